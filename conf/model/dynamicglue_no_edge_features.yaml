@@ -1,0 +1,7 @@
+# Ablation of DynamicGlue: cross layers without edge features.
+defaults:
+  - dynamicglue
+  - _self_
+
+matcher_conf:
+  edge_features: false

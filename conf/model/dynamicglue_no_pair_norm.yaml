@@ -1,0 +1,7 @@
+# Ablation of DynamicGlue: no PairNorm after the layers.
+defaults:
+  - dynamicglue
+  - _self_
+
+matcher_conf:
+  pair_norm: false

@@ -1,0 +1,105 @@
+"""The one LightningModule shared by every matcher of the zoo."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import torch
+from lightning import LightningModule
+from torch import Tensor
+
+import dg_plugin
+from dg_plugin.registry import get_matcher
+
+
+def _plain(value: Any) -> Any:
+    """OmegaConf containers -> plain Python, so checkpoints load with ``weights_only=True``."""
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+    except ImportError:  # pragma: no cover - hydra is a dependency
+        return value
+    if isinstance(value, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
+class MatcherModule(LightningModule):
+    """Trains, validates and tests any registered matcher.
+
+    Args:
+        matcher: the zoo name of the matcher (see :func:`dg_plugin.registry.list_matchers`).
+        matcher_conf: keyword arguments of the matcher's constructor.
+        optimizer: a partial ``torch.optim`` constructor taking the parameters
+            (Hydra ``_partial_: true``); Adam with lr 1e-4 when None.
+        scheduler: an optional partial LR-scheduler constructor taking the optimizer.
+        scheduler_interval: ``"epoch"`` or ``"step"``, how often the scheduler steps.
+
+    ``validation_step`` and ``test_step`` return ``{"pred", "batch"}`` for the metric callbacks.
+    A training batch whose loss is not finite is skipped and counted in ``train/skipped_batches``.
+    """
+
+    def __init__(self, matcher: str, matcher_conf: dict[str, Any] | None = None,
+                 optimizer: Callable[..., torch.optim.Optimizer] | None = None,
+                 scheduler: Callable[..., Any] | None = None,
+                 scheduler_interval: str = "epoch") -> None:
+        super().__init__()
+        matcher_conf = dict(_plain(matcher_conf) or {})
+        self.save_hyperparameters({"matcher": matcher, "matcher_conf": matcher_conf,
+                                   "scheduler_interval": scheduler_interval})
+        self.matcher = get_matcher(matcher, **matcher_conf)
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        self.skipped_batches = 0
+
+    @property
+    def trainable(self) -> bool:
+        return bool(getattr(self.matcher, "trainable", True)) and any(
+            p.requires_grad for p in self.matcher.parameters())
+
+    def forward(self, batch: dict[str, Any]) -> dict[str, Any]:
+        return self.matcher(batch)
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor | None:
+        pred = self.matcher(batch)
+        loss, terms = self.matcher.loss(pred, batch)
+        batch_size = int(batch["num_pairs"])
+        if not torch.isfinite(loss):
+            self.skipped_batches += 1
+            self.log("train/skipped_batches", float(self.skipped_batches), batch_size=batch_size)
+            return None  # Lightning skips the optimizer step for this batch
+        self.log("train/loss", loss, prog_bar=True, batch_size=batch_size)
+        for name, value in terms.items():
+            self.log(f"train/{name}", value, batch_size=batch_size)
+        return loss
+
+    def _eval_step(self, batch: dict[str, Any], stage: str) -> dict[str, Any]:
+        pred = self.matcher(batch)
+        if self.trainable:
+            loss, _ = self.matcher.loss(pred, batch)
+            if torch.isfinite(loss):
+                self.log(f"{stage}/loss", loss, prog_bar=stage == "val",
+                         batch_size=int(batch["num_pairs"]), sync_dist=True)
+        return {"pred": pred, "batch": batch}
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
+        return self._eval_step(batch, "val")
+
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
+        return self._eval_step(batch, "test")
+
+    def configure_optimizers(self) -> Any:
+        params = [p for p in self.parameters() if p.requires_grad]
+        factory = self.optimizer_factory or (lambda p: torch.optim.Adam(p, lr=1e-4))
+        optimizer = factory(params)
+        if self.scheduler_factory is None:
+            return optimizer
+        scheduler = self.scheduler_factory(optimizer)
+        return {"optimizer": optimizer,
+                "lr_scheduler": {"scheduler": scheduler, "monitor": "val/loss",
+                                 "interval": self.hparams.scheduler_interval}}
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["dg_plugin_version"] = dg_plugin.__version__
+        checkpoint["matcher"] = self.hparams.matcher
+        checkpoint["matcher_conf"] = dict(self.hparams.matcher_conf)
+

@@ -1,0 +1,76 @@
+"""Training losses on the assignment of a matcher (LightGlue layout of ``log_assignment``)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from dg_plugin.batching import pair_slices
+
+
+def _check_labels(labels: Tensor, size: int, name: str) -> None:
+    if labels.numel() and (labels.min() < -2 or labels.max() >= size):
+        raise ValueError(f"{name} must hold indices in [0, {size}) or -1 / -2, "
+                         f"got values in [{int(labels.min())}, {int(labels.max())}]")
+
+
+def nll_loss(log_assignment: list[Tensor], gt_matches0: Tensor, gt_matches1: Tensor, ptr0: Tensor,
+             ptr1: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    """Negative log-likelihood of the ground-truth assignment, ``-(L_M + L_N^A + L_N^B)``.
+
+    Per pair: ``L_M`` is the mean of ``log P_ij`` over the ground-truth matches
+    ``gt_matches0[i] = j >= 0``; ``L_N^A = 1 / (2 |N_A|) * sum_{i in N_A} log(1 - sigma_i)`` over
+    the non-matchable keypoints ``N_A`` of image 0 (``gt_matches0 == -1``), read from the last
+    column of ``log_assignment``; ``L_N^B`` the same for image 1 (``gt_matches1 == -1``, last row).
+    A term with an empty set is 0. Unlabelled keypoints (-2) are ignored. The loss is the mean
+    over the pairs with at least one labelled keypoint; a batch without any returns a zero that
+    is still connected to ``log_assignment`` (so ``backward`` works and gives zero gradients).
+
+    Args:
+        log_assignment: B tensors ``(N_b + 1, M_b + 1)``: ``log P`` in the top-left block,
+            ``log(1 - sigma)`` of image 0 in ``[:-1, -1]`` and of image 1 in ``[-1, :-1]``.
+        gt_matches0: ``(N_total,)`` local index into image 1, -1 non-matchable, -2 unlabelled.
+        gt_matches1: ``(M_total,)`` local index into image 0, same codes.
+        ptr0: ``(B+1,)`` offsets of image 0; ``ptr1`` of image 1.
+
+    Returns:
+        The scalar loss and the batch means of its terms, as positive NLLs, for logging:
+        ``loss/total``, ``loss/match``, ``loss/unmatchable0``, ``loss/unmatchable1``.
+    """
+    if len(log_assignment) != ptr0.numel() - 1:
+        raise ValueError(f"log_assignment has {len(log_assignment)} pairs but ptr0 has "
+                         f"{ptr0.numel() - 1}")
+    zero = sum(scores.sum() * 0.0 for scores in log_assignment)
+    match_terms, unmatchable0_terms, unmatchable1_terms = [], [], []
+    for scores, pair0, pair1 in zip(log_assignment, pair_slices(ptr0), pair_slices(ptr1)):
+        labels0, labels1 = gt_matches0[pair0].long(), gt_matches1[pair1].long()
+        n, m = labels0.shape[0], labels1.shape[0]
+        if scores.shape != (n + 1, m + 1):
+            raise ValueError(f"log_assignment entry has shape {tuple(scores.shape)} but the pair "
+                             f"has {n} x {m} keypoints, expected {(n + 1, m + 1)}")
+        _check_labels(labels0, m, "gt_matches0")
+        _check_labels(labels1, n, "gt_matches1")
+        if not ((labels0 != -2).any() or (labels1 != -2).any()):
+            continue
+        matched = labels0 >= 0
+        if matched.any():
+            rows = matched.nonzero().squeeze(1)
+            match_terms.append(-scores[rows, labels0[rows]].mean())
+        else:
+            match_terms.append(zero)
+        unmatchable0 = labels0 == -1
+        unmatchable0_terms.append(-scores[:-1, -1][unmatchable0].mean() / 2
+                                  if unmatchable0.any() else zero)
+        unmatchable1 = labels1 == -1
+        unmatchable1_terms.append(-scores[-1, :-1][unmatchable1].mean() / 2
+                                  if unmatchable1.any() else zero)
+    if not match_terms:
+        terms = {"loss/match": zero, "loss/unmatchable0": zero, "loss/unmatchable1": zero}
+        return zero, {"loss/total": zero.detach(), **{k: v.detach() for k, v in terms.items()}}
+    match = torch.stack(match_terms).mean()
+    unmatchable0 = torch.stack(unmatchable0_terms).mean()
+    unmatchable1 = torch.stack(unmatchable1_terms).mean()
+    total = match + unmatchable0 + unmatchable1
+    logs = {"loss/total": total.detach(), "loss/match": match.detach(),
+            "loss/unmatchable0": unmatchable0.detach(), "loss/unmatchable1": unmatchable1.detach()}
+    return total, logs

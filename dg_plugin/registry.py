@@ -1,0 +1,116 @@
+"""The zoo: one explicit name -> class mapping for matchers and datamodules.
+
+Built-in entries are listed below as import paths, so that importing the registry does not
+import every model. Third-party packages add entries through the entry-point group
+``dg_plugin.zoo``; each entry point's name is the zoo name and its object a matcher class
+(an ``nn.Module``) or a ``LightningDataModule`` class::
+
+    [options.entry_points]
+    dg_plugin.zoo =
+        mymatcher = my_package.models:MyMatcher
+"""
+
+from __future__ import annotations
+
+import importlib
+from importlib.metadata import entry_points
+from typing import Any, Callable, TypeVar
+
+ENTRY_POINT_GROUP = "dg_plugin.zoo"
+
+_MATCHERS: dict[str, Any] = {
+    "dynamicglue": "dg_plugin.models.dynamicglue:DynamicGlue",
+    "mnn": "dg_plugin.models.mnn:MutualNearestNeighbor",
+}
+_DATAMODULES: dict[str, Any] = {
+    "points": "datamodules.points:PointsDataModule",
+}
+_entry_points_loaded = False
+
+T = TypeVar("T")
+
+
+def _load_entry_points() -> None:
+    global _entry_points_loaded
+    if _entry_points_loaded:
+        return
+    _entry_points_loaded = True
+    from lightning import LightningDataModule
+    from torch import nn
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        obj = ep.load()
+        if isinstance(obj, type) and issubclass(obj, LightningDataModule):
+            _DATAMODULES.setdefault(ep.name, obj)
+        elif isinstance(obj, type) and issubclass(obj, nn.Module):
+            _MATCHERS.setdefault(ep.name, obj)
+        else:
+            raise TypeError(f"entry point {ep.name!r} in group {ENTRY_POINT_GROUP!r} must name a "
+                            f"matcher (nn.Module) or LightningDataModule class, got {obj!r}")
+
+
+def _resolve(table: dict[str, Any], name: str) -> type:
+    entry = table[name]
+    if isinstance(entry, str):
+        module, attr = entry.split(":")
+        entry = getattr(importlib.import_module(module), attr)
+        table[name] = entry
+    return entry
+
+
+def _register(table: dict[str, Any], kind: str, name: str) -> Callable[[type[T]], type[T]]:
+    def decorator(cls: type[T]) -> type[T]:
+        current = table.get(name)
+        if current is not None and current is not cls and not isinstance(current, str):
+            raise ValueError(f"{kind} name {name!r} is already registered to {current!r}")
+        table[name] = cls
+        return cls
+
+    return decorator
+
+
+def register_matcher(name: str) -> Callable[[type[T]], type[T]]:
+    """Class decorator that adds a matcher to the zoo under ``name``."""
+    return _register(_MATCHERS, "matcher", name)
+
+
+def register_datamodule(name: str) -> Callable[[type[T]], type[T]]:
+    """Class decorator that adds a datamodule to the zoo under ``name``."""
+    return _register(_DATAMODULES, "datamodule", name)
+
+
+def list_matchers() -> list[str]:
+    """Names of every registered matcher, built-in and from entry points."""
+    _load_entry_points()
+    return sorted(_MATCHERS)
+
+
+def list_datamodules() -> list[str]:
+    """Names of every registered datamodule, built-in and from entry points."""
+    _load_entry_points()
+    return sorted(_DATAMODULES)
+
+
+def get_matcher_class(name: str) -> type:
+    _load_entry_points()
+    if name not in _MATCHERS:
+        raise ValueError(f"unknown matcher {name!r}; valid names: {', '.join(list_matchers())}")
+    return _resolve(_MATCHERS, name)
+
+
+def get_datamodule_class(name: str) -> type:
+    _load_entry_points()
+    if name not in _DATAMODULES:
+        raise ValueError(f"unknown datamodule {name!r}; valid names: "
+                       f"{', '.join(list_datamodules())}")
+    return _resolve(_DATAMODULES, name)
+
+
+def get_matcher(name: str, **kwargs: Any) -> Any:
+    """Build the matcher registered as ``name`` with keyword arguments ``kwargs``."""
+    return get_matcher_class(name)(**kwargs)
+
+
+def get_datamodule(name: str, **kwargs: Any) -> Any:
+    """Build the datamodule registered as ``name`` with keyword arguments ``kwargs``."""
+    return get_datamodule_class(name)(**kwargs)

@@ -1,0 +1,47 @@
+"""Shared fixtures: Hydra configs composed from conf/ and shrunk for CPU tests."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, open_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF_DIR = ROOT / "conf"
+
+# Small enough for 2 CPU cores, big enough to exercise batching and every layer type.
+SMALL_DATA = ["data.num_train=16", "data.num_val=8", "data.num_test=8", "data.batch_size=4",
+              "data.num_points=60"]
+SMALL_DG = ["model.matcher_conf.descriptor_dim=32", "model.matcher_conf.n_layers=2",
+            "model.matcher_conf.num_heads=2"]
+
+
+def compose_train(overrides: list[str], output_dir: Path) -> DictConfig:
+    """Compose conf/train.yaml like ``python train.py <overrides>``, writing into output_dir."""
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=overrides, return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.paths.root_dir = str(ROOT)
+        cfg.paths.output_dir = str(output_dir)
+        cfg.paths.log_dir = str(output_dir / "logs")
+        cfg.paths.data_dir = str(output_dir / "data")
+        cfg.hydra.runtime.output_dir = str(output_dir)
+        cfg.hydra.job.num = 0
+    HydraConfig().set_config(cfg)
+    return cfg
+
+
+@pytest.fixture
+def compose_cfg(tmp_path: Path):
+    """Factory fixture: ``compose_cfg([...overrides])`` -> a config writing into tmp_path."""
+
+    def _compose(overrides: list[str]) -> DictConfig:
+        return compose_train(overrides, tmp_path)
+
+    yield _compose
+    GlobalHydra.instance().clear()

@@ -1,0 +1,108 @@
+"""Train and test a zoo matcher: ``python train.py model=dynamicglue data=points``.
+
+``train(cfg)`` is a plain function that tests and sweepers call directly; ``main`` is the Hydra
+wrapper around it. Multirun comparisons: ``python train.py -m model=mnn,dynamicglue``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning as L
+from omegaconf import DictConfig, OmegaConf
+
+log = logging.getLogger(__name__)
+
+
+def register_resolvers() -> None:
+    """OmegaConf resolvers used by conf/ (idempotent)."""
+    if not OmegaConf.has_resolver("dg.env_missing"):
+        OmegaConf.register_new_resolver("dg.env_missing", lambda name: name not in os.environ)
+
+
+def instantiate_group(cfg: DictConfig | None) -> list[Any]:
+    """Instantiate every ``_target_`` entry of a callbacks/logger group, in order."""
+    if not cfg:
+        return []
+    if not isinstance(cfg, DictConfig):
+        raise TypeError(f"expected a mapping of name -> config, got {type(cfg).__name__}")
+    return [hydra.utils.instantiate(entry) for entry in cfg.values()
+            if isinstance(entry, DictConfig) and "_target_" in entry]
+
+
+def resolve_ckpt_path(ckpt_path: str | None, search_dirs: list[str | Path]) -> str | None:
+    """``"last"`` -> the newest ``last.ckpt`` in the first of ``search_dirs`` that has one.
+
+    Any other value must be an existing file.
+    """
+    if ckpt_path is None:
+        return None
+    if ckpt_path == "last":
+        for folder in search_dirs:
+            candidates = sorted(Path(folder).rglob("last.ckpt"), key=lambda p: p.stat().st_mtime)
+            if candidates:
+                return str(candidates[-1])
+        raise FileNotFoundError(f"ckpt_path=last but no last.ckpt exists below "
+                                f"{', '.join(str(d) for d in search_dirs)}")
+    if not Path(ckpt_path).is_file():
+        raise FileNotFoundError(f"ckpt_path {ckpt_path} does not exist")
+    return str(ckpt_path)
+
+
+def train(cfg: DictConfig) -> dict[str, float]:
+    """Fit (when the matcher is trainable) and test the configured matcher.
+
+    Returns:
+        Every metric the trainer logged (``train/...``, ``val/...``, ``test/...``) as floats.
+    """
+    register_resolvers()
+    if cfg.get("seed") is not None:
+        L.seed_everything(cfg.seed, workers=True)
+
+    log.info("Instantiating datamodule <%s>", cfg.data._target_)
+    datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data)
+    log.info("Instantiating model <%s>", cfg.model.get("matcher", cfg.model._target_))
+    model: L.LightningModule = hydra.utils.instantiate(cfg.model)
+    callbacks = instantiate_group(cfg.get("callbacks"))
+    loggers = instantiate_group(cfg.get("logger"))
+    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks,
+                                                 logger=loggers or False)
+    for logger in loggers:
+        logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
+
+    given_ckpt = resolve_ckpt_path(cfg.get("ckpt_path"),
+                                   [cfg.paths.output_dir, Path(cfg.paths.log_dir) / cfg.task_name])
+    trainable = bool(getattr(model, "trainable", True))
+    fitted = False
+    if cfg.get("train") and trainable:
+        trainer.fit(model=model, datamodule=datamodule, ckpt_path=given_ckpt)
+        fitted = True
+    elif cfg.get("train"):
+        log.info("Matcher %s has nothing to train; skipping fit", cfg.model.get("matcher"))
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
+
+    if cfg.get("test"):
+        ckpt_path = None
+        if fitted and trainer.checkpoint_callback is not None:
+            ckpt_path = trainer.checkpoint_callback.best_model_path or None
+        elif not fitted:
+            ckpt_path = given_ckpt
+        if fitted and ckpt_path is None:
+            log.warning("No best checkpoint found; testing the current weights")
+        trainer.test(model=model, datamodule=datamodule, ckpt_path=ckpt_path)
+        metrics.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+    return metrics
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="train")
+def main(cfg: DictConfig) -> float | None:
+    metrics = train(cfg)
+    return metrics.get(cfg.get("optimized_metric"))
+
+
+if __name__ == "__main__":
+    main()
