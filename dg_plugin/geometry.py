@@ -24,6 +24,9 @@ from kornia.geometry.epipolar import find_fundamental, symmetrical_epipolar_dist
 from torch import Tensor
 
 MIN_MATCHES = 8
+# Smallest / largest eigenvalue of a point set's weighted covariance below which the points are
+# taken as collinear (or coincident), where the 8-point system has no unique solution.
+COLLINEAR_RATIO = 1e-8
 
 
 def normalize_keypoints(keypoints: Tensor, image_size: Tensor | None = None,
@@ -50,6 +53,16 @@ def normalize_keypoints(keypoints: Tensor, image_size: Tensor | None = None,
     return (keypoints - size / 2) / size.max()
 
 
+def _collinear(points: Tensor, weights: Tensor) -> bool:
+    """Whether weighted points ``(K, 2)`` lie (numerically) on one line or at one point."""
+    weights = weights.clamp_min(0)
+    mean = (weights[:, None] * points).sum(0) / weights.sum()
+    centred = points - mean
+    covariance = (weights[:, None] * centred).T @ centred / weights.sum()
+    eigenvalues = torch.linalg.eigvalsh(covariance)
+    return bool(eigenvalues[0] <= COLLINEAR_RATIO * eigenvalues[1].clamp_min(1e-300))
+
+
 def weighted_fundamental(points0: Tensor, points1: Tensor, weights: Tensor,
                          min_matches: int = MIN_MATCHES) -> Tensor | None:
     """Weighted 8-point fundamental matrix of one pair, or None where it cannot be estimated.
@@ -62,16 +75,20 @@ def weighted_fundamental(points0: Tensor, points1: Tensor, weights: Tensor,
 
     Returns:
         ``F (3, 3)`` with ``x1^T F x0 = 0`` in the input dtype, or None when fewer than
-        ``min_matches`` matches have a positive weight or the fit is not finite or zero
-        (degenerate configurations: all points at one pixel, collinear points).
+        ``min_matches`` matches have a positive weight, the weighted points of either image are
+        collinear or coincident (no unique solution), or the fit is not finite or zero.
     """
     if int((weights > 0).sum()) < min_matches:
         return None
-    fundamental = find_fundamental(points0[None].to(torch.float64), points1[None].to(torch.float64),
-                                   weights[None].to(torch.float64))[0]
+    dtype = points0.dtype
+    points0, points1 = points0.to(torch.float64), points1.to(torch.float64)
+    weights64 = weights.to(torch.float64)
+    if _collinear(points0, weights64) or _collinear(points1, weights64):
+        return None
+    fundamental = find_fundamental(points0[None], points1[None], weights64[None])[0]
     if not torch.isfinite(fundamental).all() or fundamental.abs().max() == 0:
         return None
-    return fundamental.to(points0.dtype)
+    return fundamental.to(dtype)
 
 
 def symmetric_epipolar_distance(points0: Tensor, points1: Tensor, fundamental: Tensor,

@@ -1,10 +1,11 @@
-"""Matching metrics for dynamic scenes: relative-pose AUC, precision, matching score, moving-object ratios.
+"""Matching metrics for dynamic scenes: pose AUC, precision, matching score, moving-object ratios.
 
 The functions work in three steps so that a callback can gather plain numbers across processes:
 
-1. :func:`pair_statistics` turns one pair's keypoints, predicted matches and ground-truth geometry into
-   a dict of python numbers (pose error, match and keypoint counts, moving-object counts).
-2. :func:`batch_statistics` does so for every pair of a batch laid out as in :mod:`dg_plugin.batching`.
+1. :func:`pair_statistics` turns one pair's keypoints, predicted matches and ground-truth geometry
+   into a dict of python numbers (pose error, match and keypoint counts, moving-object counts).
+2. :func:`batch_statistics` does so for every pair of a batch laid out as in
+   :mod:`dg_plugin.batching`.
 3. :func:`aggregate` pools a list of such dicts over a split into the reported numbers.
 
 Conventions:
@@ -52,12 +53,13 @@ AUC_THRESHOLDS = (5.0, 10.0, 20.0)
 
 
 def normalize_keypoints(keypoints: Tensor, K: Tensor) -> Tensor:
-    """Pixel coordinates ``(N, 2)`` -> normalized image coordinates ``K^-1 [x, y, 1]``, ``(N, 2)``."""
+    """Pixel coordinates ``(N, 2)`` -> normalized coordinates ``K^-1 [x, y, 1]``, ``(N, 2)``."""
     keypoints = keypoints.to(torch.float64)
     K = K.to(torch.float64)
     principal_point = K[:2, 2]
     focal = torch.stack([K[0, 0], K[1, 1]])
-    # Solve the upper-triangular system by hand so that the skew term is honoured.
+    # K^-1 by back-substitution rather than kornia's normalize_points_with_intrinsics, which
+    # ignores the skew entry K[0, 1].
     y = (keypoints[:, 1] - principal_point[1]) / focal[1]
     x = (keypoints[:, 0] - principal_point[0] - K[0, 1] * y) / focal[0]
     return torch.stack([x, y], dim=-1)
@@ -83,7 +85,7 @@ def is_rotation_only(T_0to1: Tensor) -> bool:
 def match_errors(
     kpts0: Tensor, kpts1: Tensor, K0: Tensor, K1: Tensor, T_0to1: Tensor
 ) -> Tensor:
-    """Squared two-image error of each correspondence under the ground truth, normalized coordinates.
+    """Squared two-image error of each correspondence under the ground truth (normalized coords).
 
     The squared symmetric epipolar distance under ``E = [t]x R``; for a rotation-only pair the
     squared symmetric transfer error under ``x1 ~ R x0`` (see the module docstring).
@@ -112,7 +114,7 @@ def match_errors(
 
 
 def rotation_error_deg(R_gt: np.ndarray, R_est: np.ndarray) -> float:
-    """Angle in degrees of the rotation ``R_gt^T R_est`` that takes the ground truth to the estimate."""
+    """Angle in degrees of ``R_gt^T R_est``, the rotation from the ground truth to the estimate."""
     cos = (np.trace(np.asarray(R_gt).T @ np.asarray(R_est)) - 1.0) / 2.0
     return math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
 
@@ -266,19 +268,16 @@ def pair_statistics(
     rotation_only = is_rotation_only(T_0to1)
     estimate = estimate_relative_pose(matched_kpts0, matched_kpts1, K0, K1, ransac_px)
     if estimate is None:
-        rotation_error = translation_error = pose_error = math.inf
+        rotation_error = translation_error = math.inf
     else:
         R_est, t_est, _ = estimate
-        R_gt, t_gt = T_0to1[:3, :3].numpy(), T_0to1[:3, 3].numpy()
-        rotation_error = rotation_error_deg(R_gt, R_est)
-        if rotation_only:
-            translation_error = math.nan
-            pose_error = rotation_error
-        else:
-            translation_error = translation_error_deg(t_gt, t_est)
-            pose_error = max(rotation_error, translation_error)
-    if rotation_only and estimate is None:
+        rotation_error = rotation_error_deg(T_0to1[:3, :3].numpy(), R_est)
+        translation_error = translation_error_deg(T_0to1[:3, 3].numpy(), t_est)
+    if rotation_only:
         translation_error = math.nan
+        pose_error = rotation_error
+    else:
+        pose_error = max(rotation_error, translation_error)
 
     matched_moving1 = torch.zeros(num_keypoints1, dtype=torch.bool)
     matched_moving1[index1] = True

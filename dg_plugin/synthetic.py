@@ -40,7 +40,8 @@ class SceneConfig:
         camera_height: height of the cameras above the road, metres.
         num_moving_objects: how many objects drive between t0 and t1 (temporal pairs).
         num_parked_objects: how many objects of the same kind stay put.
-        points_per_object: 3D points sampled on each object's surface.
+        object_point_fraction: 3D points sampled on each object's surface, as a share of
+            ``num_points`` (at least 3), so objects keep their weight in small scenes.
         object_depth_range: depth of object centres in camera 0, metres.
         object_translation: distance a moving object travels between t0 and t1, metres.
         object_rotation_deg: largest yaw change of a moving object, degrees.
@@ -64,7 +65,7 @@ class SceneConfig:
     camera_height: float = 1.5
     num_moving_objects: tuple[int, int] = (1, 4)
     num_parked_objects: tuple[int, int] = (1, 3)
-    points_per_object: tuple[int, int] = (15, 35)
+    object_point_fraction: tuple[float, float] = (0.05, 0.12)
     object_depth_range: tuple[float, float] = (5.0, 30.0)
     object_translation: tuple[float, float] = (0.3, 2.0)
     object_rotation_deg: float = 5.0
@@ -75,14 +76,14 @@ class SceneConfig:
     ego_rotation_deg: float = 3.0
     pixel_noise: float = 0.75
     descriptor_dim: int = 256
-    descriptor_noise: float = 0.6
+    descriptor_noise: float = 1.6
     extra_fraction: float = 0.2
     min_depth: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("depth_range", "object_depth_range", "object_translation", "dt_range",
                      "ego_translation", "num_moving_objects", "num_parked_objects",
-                     "points_per_object"):
+                     "object_point_fraction"):
             low, high = getattr(self, name)
             if low > high or low < 0:
                 raise ValueError(f"{name} must be a range 0 <= low <= high, got {(low, high)}")
@@ -247,7 +248,7 @@ def sample_scene(rng: np.random.Generator, cfg: SceneConfig) -> Scene:
         lateral = (rng.uniform(0.05, 0.95) * width - K[0, 2]) * depth / K[0, 0]
         centre = np.array([lateral, cfg.camera_height - dims[1] / 2, depth])
         heading = _rotation(rng.uniform(0.0, 2 * np.pi))
-        count = int(rng.integers(cfg.points_per_object[0], cfg.points_per_object[1] + 1))
+        count = max(int(round(cfg.num_points * rng.uniform(*cfg.object_point_fraction))), 3)
         local = _box_surface(rng, count, dims)
         at_t0 = local @ heading.T + centre
         # Objects are drawn the same way whether they will drive or not (appearance can't tell).

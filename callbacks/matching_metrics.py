@@ -1,0 +1,167 @@
+"""Lightning callback that reports the matching metrics of :mod:`dg_plugin.metrics` per split."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+from lightning.pytorch.utilities import rank_zero_only
+
+from dg_plugin.metrics import aggregate, batch_statistics, format_table
+
+
+class MatchingMetrics(pl.Callback):
+    """Collect per-pair statistics every validation / test batch; aggregate and log at epoch end.
+
+    The LightningModule's ``validation_step`` / ``test_step`` return
+    ``{"pred": pred, "batch": batch}``; without ``"batch"`` the hook's own ``batch`` is used.
+    Statistics of all dataloaders of a stage are pooled. Under DDP the per-pair statistics of
+    every rank are gathered before aggregation, so each rank logs the same numbers.
+    Logged keys are ``{stage}/{key}`` for every key of :func:`dg_plugin.metrics.aggregate`, with
+    ``stage`` ``val`` or ``test``; the last aggregate of a stage stays in ``self.metrics[stage]``.
+    The sanity check is aggregated (so that a broken batch fails early) but not logged.
+
+    After testing, global rank 0 prints :func:`dg_plugin.metrics.format_table` and, when
+    ``output_dir`` is set, writes ``{output_dir}/metrics.json`` atomically: the ``test/...`` metrics
+    plus ``model`` and ``data``.
+
+    Args:
+        ransac_px: RANSAC threshold in pixels for the relative-pose estimate.
+        output_dir: where ``metrics.json`` goes; None writes no file.
+        model_name: ``model`` entry of ``metrics.json``; None uses the LightningModule's class name.
+        data_name: ``data`` entry of ``metrics.json``; None uses the datamodule's class name.
+    """
+
+    def __init__(
+        self,
+        ransac_px: float = 1.0,
+        output_dir: str | None = None,
+        model_name: str | None = None,
+        data_name: str | None = None,
+    ) -> None:
+        super().__init__()
+        if ransac_px <= 0:
+            raise ValueError(f"ransac_px must be positive, got {ransac_px}")
+        self.ransac_px = float(ransac_px)
+        self.output_dir = output_dir
+        self.model_name = model_name
+        self.data_name = data_name
+        self.metrics: dict[str, dict[str, float]] = {}
+        self._stats: dict[str, list[dict[str, Any]]] = {"val": [], "test": []}
+
+    # -- collecting ------------------------------------------------------------------------------
+
+    def _collect(self, stage: str, outputs: Any, batch: Any) -> None:
+        if not isinstance(outputs, Mapping) or "pred" not in outputs:
+            raise TypeError(
+                f"MatchingMetrics needs the {stage} step to return a dict with 'pred' (and "
+                f"optionally 'batch'), got {type(outputs).__name__}"
+            )
+        pair_batch = outputs.get("batch", batch)
+        self._stats[stage].extend(batch_statistics(outputs["pred"], pair_batch, self.ransac_px))
+
+    def on_validation_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._stats["val"] = []
+
+    def on_test_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._stats["test"] = []
+
+    def on_validation_batch_end(
+        self,
+        trainer: pl.Trainer,
+        pl_module: pl.LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        self._collect("val", outputs, batch)
+
+    def on_test_batch_end(
+        self,
+        trainer: pl.Trainer,
+        pl_module: pl.LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        self._collect("test", outputs, batch)
+
+    # -- reporting -------------------------------------------------------------------------------
+
+    def _gathered_stats(self, trainer: pl.Trainer, stage: str) -> list[dict[str, Any]]:
+        local = self._stats[stage]
+        if (
+            trainer.world_size > 1
+            and torch.distributed.is_available()
+            and torch.distributed.is_initialized()
+        ):
+            gathered: list[Any] = [None] * torch.distributed.get_world_size()
+            torch.distributed.all_gather_object(gathered, local)
+            return [pair for rank_stats in gathered for pair in rank_stats]
+        return list(local)
+
+    def _aggregate_and_log(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str
+    ) -> dict[str, float]:
+        metrics = aggregate(self._gathered_stats(trainer, stage))
+        self.metrics[stage] = metrics
+        self._stats[stage] = []
+        if not trainer.sanity_checking:
+            # Every rank holds the gathered numbers already, so no further reduction is needed.
+            pl_module.log_dict(
+                {f"{stage}/{key}": float(value) for key, value in metrics.items()},
+                sync_dist=False,
+            )
+        return metrics
+
+    def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._aggregate_and_log(trainer, pl_module, "val")
+
+    def on_test_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        metrics = self._aggregate_and_log(trainer, pl_module, "test")
+        self._report(trainer, pl_module, metrics)
+
+    @rank_zero_only
+    def _report(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, metrics: dict[str, float]
+    ) -> None:
+        model = self.model_name or type(pl_module).__name__
+        datamodule = getattr(trainer, "datamodule", None)
+        data = self.data_name or (type(datamodule).__name__ if datamodule is not None else None)
+        print(format_table(metrics, title=f"test metrics: model={model} data={data}"))
+        if self.output_dir is None:
+            return
+        record: dict[str, Any] = {"model": model, "data": data}
+        record.update({f"test/{key}": float(value) for key, value in metrics.items()})
+        write_json_atomic(os.path.join(self.output_dir, "metrics.json"), record)
+
+
+def write_json_atomic(path: str, record: dict[str, Any]) -> None:
+    """Write ``record`` as JSON to ``path`` so that readers never see a partial file.
+
+    The text goes to a temporary file in the same directory, which then replaces ``path``.
+    """
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    # allow_nan=False: every aggregated metric is finite by construction, keep the file strict JSON.
+    text = json.dumps(record, indent=2, sort_keys=True, allow_nan=False)
+    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".metrics-", suffix=".json.tmp")
+    try:
+        # mkstemp makes the file private; metrics are meant to be read by others.
+        os.chmod(temporary, 0o644)
+        with os.fdopen(handle, "w") as file:
+            file.write(text + "\n")
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.remove(temporary)
+        raise

@@ -1,0 +1,322 @@
+"""DynamicGlue: graph attention over sparse self / cross edges with epipolar edge features.
+
+Read top to bottom: the assignment head and match filtering, the cross graph with its epipolar
+features, then the model.
+
+Graph (see :mod:`dg_plugin.graph`): one PyG graph per pair holding the pair's ``N_b`` image-0
+and ``M_b`` image-1 keypoints. Over the batch, all image-0 nodes come first and all image-1
+nodes after them (node ``N_total + m`` is keypoint ``m`` of image 1); ``batch = cat(batch0,
+batch1)`` names each node's pair, so edges, PairNorm and the head never mix pairs.
+
+Layer update, per layer ``l`` (self, then cross)::
+
+    x = x + PairNorm(TransformerConv_self(x, self_edges), batch)
+    x = x + PairNorm(TransformerConv_cross(x, cross_edges, edge_features), batch)
+
+Pre-normalising the *update* (rather than the sum) keeps the residual stream's scale set by the
+descriptors and gives every layer a unit-scale, graph-centred update, which trained stably.
+
+Edge features are inputs, not learned: the lightweight mutual-nearest-neighbour matching, the
+8-point fit and the distances run under ``torch.no_grad`` (argmax and top-k have no gradient,
+and the eigen-decomposition's gradient is unbounded at repeated eigenvalues).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch_geometric.nn import PairNorm, TransformerConv
+
+from dg_plugin.batching import ensure_batched, pair_slices
+from dg_plugin.geometry import (cross_edge_features, normalize_keypoints,
+                                weighted_fundamental)
+from dg_plugin.graph import (cross_topk_edges, descriptor_similarity, mutual_nearest_matches,
+                             self_knn_edges, to_node_edges)
+from dg_plugin.losses import nll_loss
+from dg_plugin.models.base import Matcher, check_pair_inputs
+
+EDGE_DIM = 5
+
+
+def log_assignment_matrix(scores: Tensor, logits0: Tensor, logits1: Tensor) -> Tensor:
+    """The LightGlue-layout log assignment of one pair.
+
+    ``log P_ij = logsigmoid(z_i) + logsigmoid(z_j) + log_softmax_j(S)_ij + log_softmax_i(S)_ij``,
+    i.e. ``P = sigma_i sigma_j softmax_row(S) softmax_col(S)`` computed in log space.
+
+    Args:
+        scores: ``(N, M)`` similarity ``S``.
+        logits0: ``(N,)`` matchability logits ``z`` of image 0; ``logits1`` ``(M,)`` of image 1.
+
+    Returns:
+        ``(N + 1, M + 1)``: ``log P`` in ``[:-1, :-1]``, ``log(1 - sigma_i)`` in ``[:-1, -1]``,
+        ``log(1 - sigma_j)`` in ``[-1, :-1]`` and 0 in the corner.
+    """
+    n, m = scores.shape
+    out = scores.new_zeros(n + 1, m + 1)
+    out[:n, :m] = (F.logsigmoid(logits0)[:, None] + F.logsigmoid(logits1)[None, :]
+                   + scores.log_softmax(dim=1) + scores.log_softmax(dim=0))
+    out[:n, m] = F.logsigmoid(-logits0)
+    out[n, :m] = F.logsigmoid(-logits1)
+    return out
+
+
+def mutual_matches(log_p: Tensor, threshold: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Mutual row/column maxima of ``P`` above ``threshold``.
+
+    Args:
+        log_p: ``(N, M)`` log assignment probabilities.
+        threshold: minimum ``P_ij`` of a match.
+
+    Returns:
+        ``matches0 (N,)``, ``matches1 (M,)`` (-1 unmatched) and ``matching_scores0 (N,)``,
+        ``matching_scores1 (M,)`` (``P`` of the match, 0 when unmatched).
+    """
+    n, m = log_p.shape
+    matches0 = log_p.new_full((n,), -1, dtype=torch.long)
+    matches1 = log_p.new_full((m,), -1, dtype=torch.long)
+    scores0, scores1 = log_p.new_zeros(n), log_p.new_zeros(m)
+    if n == 0 or m == 0:
+        return matches0, matches1, scores0, scores1
+    best1 = log_p.argmax(dim=1)
+    best0 = log_p.argmax(dim=0)
+    index0 = torch.arange(n, device=log_p.device)
+    probability = log_p[index0, best1].exp()
+    keep = (best0[best1] == index0) & (probability > threshold)
+    kept0, kept1 = index0[keep], best1[keep]
+    matches0[kept0], matches1[kept1] = kept1, kept0
+    scores0[kept0], scores1[kept1] = probability[keep], probability[keep]
+    return matches0, matches1, scores0, scores1
+
+
+class AssignmentHead(nn.Module):
+    """``S_ij = <W n_i, W n_j> / sqrt(d)`` with one shared projection, and matchability logits."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.projection = nn.Linear(dim, dim)
+        self.matchability = nn.Linear(dim, 1)
+        self.scale = 1.0 / math.sqrt(dim)
+
+    def forward(self, nodes0: Tensor, nodes1: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``nodes0 (N, d)``, ``nodes1 (M, d)`` -> log assignment ``(N+1, M+1)``, logits ``(N,)``, ``(M,)``."""
+        scores = self.projection(nodes0) @ self.projection(nodes1).T * self.scale
+        logits0 = self.matchability(nodes0).squeeze(-1)
+        logits1 = self.matchability(nodes1).squeeze(-1)
+        return log_assignment_matrix(scores, logits0, logits1), logits0, logits1
+
+
+class DynamicGlue(Matcher):
+    """Sparse graph-attention matcher for dynamic scenes (see the module docstring).
+
+    Inputs: a pair or batch in the layout of :mod:`dg_plugin.batching` with ``keypoints0/1``,
+    ``descriptors0/1 (., input_dim)``, ``t0/1`` and either ``K0/1`` for all pairs or
+    ``image_size0/1``. Outputs (local indices): ``matches0 (N_total,)``, ``matches1 (M_total,)``
+    (-1 unmatched), ``matching_scores0/1`` (``P`` of the match, 0 unmatched),
+    ``matchability0/1`` (sigma) and ``log_assignment``, B tensors ``(N_b + 1, M_b + 1)``
+    (:func:`log_assignment_matrix`).
+
+    Args:
+        descriptor_dim: node embedding size ``d``; a multiple of ``num_heads``.
+        input_dim: descriptor size of the input; None means ``descriptor_dim`` (no projection),
+            otherwise a learned linear projection ``input_dim -> descriptor_dim``.
+        n_layers: number of (self, cross) layer pairs.
+        num_heads: attention heads of every TransformerConv (``out_channels = d // heads``).
+        k_self: nearest keypoints (image distance) each keypoint receives from, same image.
+        k_cross: most similar descriptors (cosine) each keypoint receives from, other image.
+        filter_threshold: minimum ``P_ij`` of a returned match.
+        edge_features: give cross layers the five epipolar / time edge features.
+        use_time: False zeroes the time-difference feature.
+        pair_norm: apply PairNorm to every layer's update.
+        iterative: rebuild cross edges and their features after every layer from the current
+            embeddings (the lightweight matching then also uses them).
+        epipolar_eps: added to the squared epipolar distance before the log.
+        fallback_distance: squared epipolar distance assumed for a pair without ``F``.
+        max_distance: upper clamp of the squared epipolar distance (normalised units).
+    """
+
+    trainable = True
+
+    def __init__(self, *, descriptor_dim: int = 256, input_dim: int | None = None,
+                 n_layers: int = 9, num_heads: int = 4, k_self: int = 10, k_cross: int = 10,
+                 filter_threshold: float = 0.1, edge_features: bool = True, use_time: bool = True,
+                 pair_norm: bool = True, iterative: bool = False, epipolar_eps: float = 1e-8,
+                 fallback_distance: float = 1e2, max_distance: float = 1e4) -> None:
+        super().__init__()
+        if descriptor_dim % num_heads != 0:
+            raise ValueError(f"descriptor_dim {descriptor_dim} is not a multiple of "
+                             f"num_heads {num_heads}")
+        self.descriptor_dim = descriptor_dim
+        self.input_dim = descriptor_dim if input_dim is None else input_dim
+        self.n_layers = n_layers
+        self.k_self = k_self
+        self.k_cross = k_cross
+        self.filter_threshold = filter_threshold
+        self.edge_features = edge_features
+        self.use_time = use_time
+        self.iterative = iterative
+        self.epipolar_eps = epipolar_eps
+        self.fallback_distance = fallback_distance
+        self.max_distance = max_distance
+
+        self.input_projection = (nn.Identity() if self.input_dim == descriptor_dim
+                                 else nn.Linear(self.input_dim, descriptor_dim))
+        head_dim = descriptor_dim // num_heads
+        self.self_layers = nn.ModuleList(
+            TransformerConv(descriptor_dim, head_dim, heads=num_heads, concat=True)
+            for _ in range(n_layers))
+        self.cross_layers = nn.ModuleList(
+            TransformerConv(descriptor_dim, head_dim, heads=num_heads, concat=True,
+                            edge_dim=EDGE_DIM if edge_features else None)
+            for _ in range(n_layers))
+        self.norm = PairNorm() if pair_norm else None
+        self.head = AssignmentHead(descriptor_dim)
+
+    # Inputs ---------------------------------------------------------------------------------
+
+    def _check_inputs(self, data: dict[str, Any]) -> bool:
+        """Validate a batch; return whether intrinsics are used."""
+        for side in "01":
+            value = data.get(f"t{side}")
+            if isinstance(value, list) and any(v is None for v in value):
+                raise ValueError(f"t{side} (timestamp of image {side} in seconds) is missing for "
+                                 f"some pairs; pass it, or t0 = t1 for a stereo pair")
+        check_pair_inputs(data, descriptor_dim=self.input_dim, need_time=True)
+        has_k = [data.get(f"K{side}") is not None for side in "01"]
+        for side in "01":
+            value = data.get(f"K{side}")
+            if isinstance(value, list):
+                raise ValueError(f"K{side} must be given for all pairs of a batch or for none")
+        if has_k[0] != has_k[1]:
+            raise ValueError("K0 and K1 must be given together (or neither)")
+        num_pairs = data["ptr0"].numel() - 1
+        if has_k[0]:
+            for side in "01":
+                if tuple(data[f"K{side}"].shape) != (num_pairs, 3, 3):
+                    raise ValueError(f"K{side} must have shape (B, 3, 3) = ({num_pairs}, 3, 3), "
+                                     f"got {tuple(data[f'K{side}'].shape)}")
+        else:
+            for side in "01":
+                size = data.get(f"image_size{side}")
+                if not isinstance(size, Tensor) or tuple(size.shape) != (num_pairs, 2):
+                    raise ValueError(f"image_size{side} (W, H) of shape (B, 2) is needed "
+                                     f"without intrinsics K{side}")
+        return has_k[0]
+
+    # Cross graph ----------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def _cross_graph(self, features0: Tensor, features1: Tensor, points0: list[Tensor],
+                     points1: list[Tensor], ptr0: Tensor, ptr1: Tensor,
+                     time_difference: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Cross edges (node indices, both directions) and their ``(E, 5)`` features or None.
+
+        ``features0/1`` are the descriptors (or current embeddings) used for the top-k
+        similarity and for the lightweight mutual-nearest-neighbour matching.
+        """
+        num_nodes0 = features0.shape[0]
+        edges_0to1, edges_1to0 = cross_topk_edges(features0, features1, ptr0, ptr1, self.k_cross)
+        edge_index = torch.cat([to_node_edges(edges_0to1, 0, num_nodes0),
+                                to_node_edges(edges_1to0, num_nodes0, 0)], 1)
+        if not self.edge_features:
+            return edge_index, None
+        features_0to1, features_1to0 = [], []
+        for b, (pair0, pair1) in enumerate(zip(pair_slices(ptr0), pair_slices(ptr1))):
+            in_pair_0to1 = (edges_0to1[1] >= pair1.start) & (edges_0to1[1] < pair1.stop)
+            in_pair_1to0 = (edges_1to0[1] >= pair0.start) & (edges_1to0[1] < pair0.stop)
+            local_0to1 = edges_0to1[:, in_pair_0to1] - torch.tensor(
+                [[pair0.start], [pair1.start]], device=edges_0to1.device)
+            local_1to0 = edges_1to0[:, in_pair_1to0] - torch.tensor(
+                [[pair1.start], [pair0.start]], device=edges_1to0.device)
+            similarity = descriptor_similarity(features0[pair0], features1[pair1])
+            index0, index1, weights = mutual_nearest_matches(similarity)
+            fundamental = weighted_fundamental(points0[b][index0], points1[b][index1], weights)
+            weight_sum = weights.sum() if fundamental is not None else 0.0
+            pair_0to1, pair_1to0 = cross_edge_features(
+                points0[b], points1[b], local_0to1, local_1to0, fundamental, weight_sum,
+                time_difference[b], eps=self.epipolar_eps,
+                fallback_distance=self.fallback_distance, max_distance=self.max_distance)
+            features_0to1.append(pair_0to1)
+            features_1to0.append(pair_1to0)
+        # cross_topk_edges emits each direction pair by pair, so the per-pair chunks line up.
+        edge_attr = torch.cat(features_0to1 + features_1to0, 0).to(features0.dtype)
+        return edge_index, edge_attr
+
+    # Model ----------------------------------------------------------------------------------
+
+    def _update(self, x: Tensor, message: Tensor, batch: Tensor, num_pairs: int) -> Tensor:
+        if self.norm is not None:
+            message = self.norm(message, batch, batch_size=num_pairs)
+        return x + message
+
+    def match(self, data: dict[str, Any]) -> dict[str, Any]:
+        """Match a batch (see :mod:`dg_plugin.batching`); the outputs of the class docstring."""
+        use_k = self._check_inputs(data)
+        keypoints0, keypoints1 = data["keypoints0"], data["keypoints1"]
+        descriptors0, descriptors1 = data["descriptors0"], data["descriptors1"]
+        ptr0, ptr1 = data["ptr0"], data["ptr1"]
+        slices0, slices1 = pair_slices(ptr0), pair_slices(ptr1)
+        num_pairs = len(slices0)
+        num_nodes0 = keypoints0.shape[0]
+        dtype = descriptors0.dtype
+
+        points0, points1 = [], []
+        for b, (pair0, pair1) in enumerate(zip(slices0, slices1)):
+            if use_k:
+                points0.append(normalize_keypoints(keypoints0[pair0], K=data["K0"][b]))
+                points1.append(normalize_keypoints(keypoints1[pair1], K=data["K1"][b]))
+            else:
+                points0.append(normalize_keypoints(keypoints0[pair0], data["image_size0"][b]))
+                points1.append(normalize_keypoints(keypoints1[pair1], data["image_size1"][b]))
+        t0 = torch.as_tensor(data["t0"], dtype=dtype).reshape(num_pairs)
+        t1 = torch.as_tensor(data["t1"], dtype=dtype).reshape(num_pairs)
+        time_difference = (t1 - t0) if self.use_time else torch.zeros_like(t0)
+
+        batch = torch.cat([data["batch0"], data["batch1"]]).to(keypoints0.device)
+        self_edges = torch.cat([self_knn_edges(keypoints0, ptr0, self.k_self),
+                                self_knn_edges(keypoints1, ptr1, self.k_self) + num_nodes0], 1)
+        cross_edges, cross_attr = self._cross_graph(descriptors0, descriptors1, points0, points1,
+                                                    ptr0, ptr1, time_difference)
+
+        x = torch.cat([self.input_projection(descriptors0), self.input_projection(descriptors1)])
+        if x.shape[0] > 0:
+            for layer in range(self.n_layers):
+                if self.iterative and layer > 0:
+                    cross_edges, cross_attr = self._cross_graph(
+                        x[:num_nodes0], x[num_nodes0:], points0, points1, ptr0, ptr1,
+                        time_difference)
+                x = self._update(x, self.self_layers[layer](x, self_edges), batch, num_pairs)
+                cross_message = (self.cross_layers[layer](x, cross_edges, cross_attr)
+                                 if self.edge_features else self.cross_layers[layer](x, cross_edges))
+                x = self._update(x, cross_message, batch, num_pairs)
+        nodes0, nodes1 = x[:num_nodes0], x[num_nodes0:]
+
+        outputs: dict[str, list[Tensor]] = {key: [] for key in (
+            "matches0", "matches1", "matching_scores0", "matching_scores1", "matchability0",
+            "matchability1")}
+        log_assignment = []
+        for pair0, pair1 in zip(slices0, slices1):
+            pair_assignment, logits0, logits1 = self.head(nodes0[pair0], nodes1[pair1])
+            log_assignment.append(pair_assignment)
+            matches = mutual_matches(pair_assignment[:-1, :-1], self.filter_threshold)
+            for key, value in zip(("matches0", "matches1", "matching_scores0",
+                                   "matching_scores1"), matches):
+                outputs[key].append(value)
+            outputs["matchability0"].append(torch.sigmoid(logits0))
+            outputs["matchability1"].append(torch.sigmoid(logits1))
+        pred: dict[str, Any] = {key: torch.cat(values) for key, values in outputs.items()}
+        pred["log_assignment"] = log_assignment
+        return pred
+
+    def loss(self, pred: dict[str, Any], data: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
+        """:func:`dg_plugin.losses.nll_loss` of ``pred["log_assignment"]`` against ``gt_matches0/1``."""
+        data = ensure_batched(data)
+        for key in ("gt_matches0", "gt_matches1"):
+            if key not in data:
+                raise ValueError(f"{key} is needed for the loss but missing from the batch")
+        return nll_loss(pred["log_assignment"], data["gt_matches0"], data["gt_matches1"],
+                        data["ptr0"], data["ptr1"])

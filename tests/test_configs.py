@@ -1,0 +1,66 @@
+"""Every conf/model and conf/data entry composes and instantiates; the zoo and conf/ agree."""
+
+from pathlib import Path
+
+import hydra
+import pytest
+
+from dg_plugin import registry
+from dg_plugin.lit_module import MatcherModule
+from tests.conftest import CONF_DIR, SMALL_DATA
+
+MODEL_CONFIGS = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
+DATA_CONFIGS = sorted(p.stem for p in (CONF_DIR / "data").glob("*.yaml"))
+
+
+def test_every_registered_name_has_a_config():
+    assert set(registry.list_matchers()) <= set(MODEL_CONFIGS)
+    assert set(registry.list_datamodules()) <= set(DATA_CONFIGS)
+
+
+@pytest.mark.parametrize("name", MODEL_CONFIGS)
+def test_model_config_instantiates_the_registered_matcher(compose_cfg, name):
+    cfg = compose_cfg([f"model={name}"])
+    module = hydra.utils.instantiate(cfg.model)
+    assert isinstance(module, MatcherModule)
+    assert isinstance(module.matcher, registry.get_matcher_class(cfg.model.matcher))
+    for key, value in cfg.model.matcher_conf.items():
+        assert module.hparams.matcher_conf[key] == value
+
+
+def test_ablation_configs_switch_one_key(compose_cfg):
+    base = compose_cfg(["model=dynamicglue"]).model.matcher_conf
+    for name, key, value in [("no_edge_features", "edge_features", False),
+                             ("no_time", "use_time", False), ("no_pair_norm", "pair_norm", False),
+                             ("iterative", "iterative", True)]:
+        conf = compose_cfg([f"model=dynamicglue_{name}"]).model.matcher_conf
+        assert conf[key] == value
+        assert {k: v for k, v in conf.items() if k != key} == \
+            {k: v for k, v in base.items() if k != key}
+
+
+@pytest.mark.parametrize("name", DATA_CONFIGS)
+def test_data_config_instantiates(compose_cfg, name):
+    cfg = compose_cfg([f"data={name}"] + (SMALL_DATA if name == "points" else []))
+    datamodule = hydra.utils.instantiate(cfg.data)
+    if name in registry.list_datamodules():
+        assert isinstance(datamodule, registry.get_datamodule_class(name))
+
+
+@pytest.mark.parametrize("group", ["trainer", "logger", "callbacks", "debug", "experiment"])
+def test_every_option_of_the_group_composes(compose_cfg, group):
+    for path in sorted((CONF_DIR / group).glob("*.yaml")):
+        cfg = compose_cfg([f"{group}={path.stem}"])
+        assert cfg is not None
+
+
+def test_wandb_logger_is_offline_without_api_key(compose_cfg, monkeypatch, tmp_path: Path):
+    from train import register_resolvers
+
+    register_resolvers()
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    cfg = compose_cfg(["logger=wandb"])
+    assert cfg.logger.wandb.offline is True
+    monkeypatch.setenv("WANDB_API_KEY", "x" * 40)
+    assert cfg.logger.wandb.offline is False

@@ -1,0 +1,75 @@
+"""train(cfg) end to end on the synthetic points data, composed from conf/ like the CLI does."""
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import CONF_DIR, SMALL_DATA, SMALL_DG
+from train import train
+
+MODEL_CONFIGS = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
+
+
+def _model_overrides(name: str) -> list[str]:
+    return [f"model={name}"] + (SMALL_DG if name.startswith("dynamicglue") else [])
+
+
+@pytest.mark.parametrize("name", MODEL_CONFIGS)
+def test_fast_dev_run_for_each_model(compose_cfg, name):
+    cfg = compose_cfg(_model_overrides(name) + SMALL_DATA + ["debug=fast_dev_run"])
+    metrics = train(cfg)
+    assert 0.0 <= metrics["test/auc@10"] <= 1.0
+    assert metrics["test/num_pairs"] == 4  # fast_dev_run tests one batch of 4 pairs
+    if name.startswith("dynamicglue"):
+        assert metrics["train/loss"] > 0
+
+
+def _logged(csv_path: Path, key: str) -> list[float]:
+    with open(csv_path) as f:
+        return [float(row[key]) for row in csv.DictReader(f) if row.get(key)]
+
+
+def test_overfit_one_batch_loss_falls(compose_cfg, tmp_path):
+    cfg = compose_cfg(["model=dynamicglue"] + SMALL_DG + SMALL_DATA +
+                      ["debug=overfit", "trainer.max_epochs=40", "trainer.log_every_n_steps=1",
+                       "model.optimizer.lr=3e-3", "callbacks=none"])
+    train(cfg)
+    losses = _logged(next(tmp_path.rglob("metrics.csv")), "train/loss")
+    assert len(losses) == 40
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_train_then_test_writes_metrics_json_and_checkpoints(compose_cfg, tmp_path):
+    cfg = compose_cfg(["model=dynamicglue"] + SMALL_DG + SMALL_DATA + ["trainer.max_epochs=2"])
+    metrics = train(cfg)
+    written = json.loads((tmp_path / "metrics.json").read_text())
+    assert written["model"] == "dynamicglue" and written["data"] == "points"
+    for key in ("auc@5", "auc@10", "auc@20", "precision", "matching_score", "m_mov", "k_mov",
+                "num_pairs", "num_matches"):
+        assert written[f"test/{key}"] == pytest.approx(metrics[f"test/{key}"], abs=1e-6)
+    assert written["test/num_pairs"] == 8
+    assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
+    assert "val/loss" in metrics
+
+
+def test_resume_from_last_checkpoint_continues_training(compose_cfg, tmp_path):
+    cfg = compose_cfg(["model=dynamicglue"] + SMALL_DG + SMALL_DATA +
+                      ["trainer.max_epochs=1", "test=false"])
+    train(cfg)
+    cfg = compose_cfg(["model=dynamicglue"] + SMALL_DG + SMALL_DATA +
+                      ["trainer.max_epochs=2", "test=false", "ckpt_path=last"])
+    train(cfg)
+    import torch
+
+    ckpt = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)
+    assert ckpt["epoch"] == 1 and ckpt["global_step"] == 2 * 4  # 16 pairs / batch 4, 2 epochs
+    assert ckpt["matcher"] == "dynamicglue"
+
+
+def test_mnn_skips_fit_and_tests(compose_cfg, tmp_path):
+    metrics = train(compose_cfg(["model=mnn"] + SMALL_DATA))
+    assert "train/loss" not in metrics
+    assert not (tmp_path / "checkpoints").exists()
+    assert metrics["test/num_pairs"] == 8
