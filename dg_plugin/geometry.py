@@ -160,7 +160,8 @@ def cross_edge_features(points0: Tensor, points1: Tensor, edges_0to1: Tensor, ed
     num_edges = log_distance.shape[0]
     mean = log_distance.mean().expand(num_edges)
     minimum = log_distance.min().expand(num_edges)
-    weights = torch.as_tensor(weight_sum, dtype=points0.dtype, device=points0.device).expand(num_edges)
+    weights = torch.as_tensor(weight_sum, dtype=points0.dtype, device=points0.device)
+    weights = weights.expand(num_edges)
     dt = torch.as_tensor(time_difference, dtype=points0.dtype, device=points0.device)
     time = torch.cat([(-dt).expand(num_0to1), dt.expand(num_edges - num_0to1)])
     features = torch.stack([log_distance, mean, minimum, weights, time], dim=1)
@@ -168,5 +169,5 @@ def cross_edge_features(points0: Tensor, points1: Tensor, edges_0to1: Tensor, ed
 
 
 def fallback_log_distance(fallback_distance: float = 1e2, eps: float = 1e-8) -> float:
-    """The constant log-distance feature of a pair without ``F`` (see :func:`cross_edge_features`)."""
+    """The constant log-distance feature of a pair without ``F`` (:func:`cross_edge_features`)."""
     return math.log(fallback_distance + eps)

@@ -17,7 +17,7 @@ CONF_DIR = ROOT / "conf"
 SMALL_DATA = ["data.num_train=16", "data.num_val=8", "data.num_test=8", "data.batch_size=4",
               "data.num_points=60"]
 SMALL_DG = ["model.matcher_conf.descriptor_dim=32", "model.matcher_conf.n_layers=2",
-            "model.matcher_conf.num_heads=2"]
+            "model.matcher_conf.num_heads=2", "model.matcher_conf.input_dim=256"]
 
 
 def compose_train(overrides: list[str], output_dir: Path) -> DictConfig:

@@ -35,7 +35,8 @@ def synthetic_pair(n, m, seed=0, with_k=False, dim=DIM):
     descriptors1 = np.concatenate([descriptors[:common], rng.normal(size=(m - common, dim))])
     descriptors1 = descriptors1 + 0.1 * rng.normal(size=(m, dim))
     # Image 1 keypoints beyond the common ones are random, unrelated pixels.
-    pixels1_all = np.concatenate([pixels1[:common], rng.uniform([0, 0], [320, 240], (m - common, 2))])
+    unrelated = rng.uniform([0, 0], [320, 240], (m - common, 2))
+    pixels1_all = np.concatenate([pixels1[:common], unrelated])
     permutation = rng.permutation(m)
     gt_matches0 = np.full(n, -1)
     gt_matches1 = np.full(m, -1)
@@ -251,6 +252,18 @@ def test_time_feature_is_used_only_with_use_time():
     assert without_edges.cross_layers[0].lin_edge is None
     torch.testing.assert_close(_log_assignment(without_edges, pair),
                                _log_assignment(without_edges, later))
+
+
+def test_epoch_timestamps_keep_sub_second_differences():
+    model = small_model()
+    short, epoch, same_time = synthetic_pair(15, 15), synthetic_pair(15, 15), synthetic_pair(15, 15)
+    epoch["t0"] = torch.tensor(1.7e9, dtype=torch.float64)
+    epoch["t1"] = torch.tensor(1.7e9 + 0.2, dtype=torch.float64)
+    same_time["t1"] = same_time["t0"]
+    torch.testing.assert_close(_log_assignment(model, epoch), _log_assignment(model, short),
+                               atol=1e-5, rtol=0)
+    assert not torch.allclose(_log_assignment(model, same_time), _log_assignment(model, short),
+                              atol=1e-5, rtol=0)
 
 
 def test_pair_norm_switch_changes_the_update():

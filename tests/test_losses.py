@@ -71,7 +71,7 @@ def test_all_unlabelled_batch_gives_zero_with_grad():
     assert loss.item() == 0.0 and loss.grad_fn is not None
     assert all(math.isfinite(v.item()) for v in terms.values())
     loss.backward()
-    assert first.grad is not None and torch.equal(first.grad, torch.zeros(2, 2, dtype=torch.float64))
+    assert torch.equal(first.grad, torch.zeros(2, 2, dtype=torch.float64))
 
 
 def test_loss_rejects_out_of_range_labels():

@@ -13,6 +13,3 @@ matching_metrics:
   output_dir: ${paths.output_dir}  # where metrics.json is written after test
   model_name: ${hydra:runtime.choices.model}
   data_name: ${hydra:runtime.choices.data}
-lr_monitor:
-  _target_: lightning.pytorch.callbacks.LearningRateMonitor
-  logging_interval: epoch

@@ -14,7 +14,8 @@ Layer update, per layer ``l`` (self, then cross)::
     x = x + PairNorm(TransformerConv_cross(x, cross_edges, edge_features), batch)
 
 Pre-normalising the *update* (rather than the sum) keeps the residual stream's scale set by the
-descriptors and gives every layer a unit-scale, graph-centred update, which trained stably.
+descriptors and gives every layer a unit-scale, graph-centred update (stable in the
+overfitting test; the post-norm ``PairNorm(x + update)`` is the alternative).
 
 Edge features are inputs, not learned: the lightweight mutual-nearest-neighbour matching, the
 8-point fit and the distances run under ``torch.no_grad`` (argmax and top-k have no gradient,
@@ -103,7 +104,8 @@ class AssignmentHead(nn.Module):
         self.scale = 1.0 / math.sqrt(dim)
 
     def forward(self, nodes0: Tensor, nodes1: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``nodes0 (N, d)``, ``nodes1 (M, d)`` -> log assignment ``(N+1, M+1)``, logits ``(N,)``, ``(M,)``."""
+        """``nodes0 (N, d)``, ``nodes1 (M, d)`` -> log assignment ``(N+1, M+1)`` and the
+        matchability logits ``(N,)``, ``(M,)``."""
         scores = self.projection(nodes0) @ self.projection(nodes1).T * self.scale
         logits0 = self.matchability(nodes0).squeeze(-1)
         logits1 = self.matchability(nodes1).squeeze(-1)
@@ -132,8 +134,9 @@ class DynamicGlue(Matcher):
         edge_features: give cross layers the five epipolar / time edge features.
         use_time: False zeroes the time-difference feature.
         pair_norm: apply PairNorm to every layer's update.
-        iterative: rebuild cross edges and their features after every layer from the current
-            embeddings (the lightweight matching then also uses them).
+        iterative: rebuild cross edges and their features after every (self, cross) layer
+            but the last from the current embeddings: the top-k similarity and the lightweight
+            matching then use the cosine similarity of the embeddings, not of the descriptors.
         epipolar_eps: added to the squared epipolar distance before the log.
         fallback_distance: squared epipolar distance assumed for a pair without ``F``.
         max_distance: upper clamp of the squared epipolar distance (normalised units).
@@ -272,9 +275,10 @@ class DynamicGlue(Matcher):
             else:
                 points0.append(normalize_keypoints(keypoints0[pair0], data["image_size0"][b]))
                 points1.append(normalize_keypoints(keypoints1[pair1], data["image_size1"][b]))
-        t0 = torch.as_tensor(data["t0"], dtype=dtype).reshape(num_pairs)
-        t1 = torch.as_tensor(data["t1"], dtype=dtype).reshape(num_pairs)
-        time_difference = (t1 - t0) if self.use_time else torch.zeros_like(t0)
+        # Subtract in float64: epoch timestamps in float32 are only accurate to minutes.
+        t0 = torch.as_tensor(data["t0"], dtype=torch.float64).reshape(num_pairs)
+        t1 = torch.as_tensor(data["t1"], dtype=torch.float64).reshape(num_pairs)
+        time_difference = ((t1 - t0) if self.use_time else torch.zeros_like(t0)).to(dtype)
 
         batch = torch.cat([data["batch0"], data["batch1"]]).to(keypoints0.device)
         self_edges = torch.cat([self_knn_edges(keypoints0, ptr0, self.k_self),
@@ -290,9 +294,9 @@ class DynamicGlue(Matcher):
                         x[:num_nodes0], x[num_nodes0:], points0, points1, ptr0, ptr1,
                         time_difference)
                 x = self._update(x, self.self_layers[layer](x, self_edges), batch, num_pairs)
-                cross_message = (self.cross_layers[layer](x, cross_edges, cross_attr)
-                                 if self.edge_features else self.cross_layers[layer](x, cross_edges))
-                x = self._update(x, cross_message, batch, num_pairs)
+                # cross_attr is None without edge features (edge_dim=None).
+                x = self._update(x, self.cross_layers[layer](x, cross_edges, cross_attr), batch,
+                                 num_pairs)
         nodes0, nodes1 = x[:num_nodes0], x[num_nodes0:]
 
         outputs: dict[str, list[Tensor]] = {key: [] for key in (
@@ -313,7 +317,7 @@ class DynamicGlue(Matcher):
         return pred
 
     def loss(self, pred: dict[str, Any], data: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
-        """:func:`dg_plugin.losses.nll_loss` of ``pred["log_assignment"]`` against ``gt_matches0/1``."""
+        """:func:`dg_plugin.losses.nll_loss` of ``pred["log_assignment"]`` and ``gt_matches0/1``."""
         data = ensure_batched(data)
         for key in ("gt_matches0", "gt_matches1"):
             if key not in data:
