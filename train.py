@@ -79,7 +79,8 @@ def train(cfg: DictConfig) -> dict[str, float]:
     trainable = bool(getattr(model, "trainable", True))
     fitted = False
     if cfg.get("train") and trainable:
-        trainer.fit(model=model, datamodule=datamodule, ckpt_path=given_ckpt)
+        # weights_only: a checkpoint is data; never run code from its pickle.
+        trainer.fit(model=model, datamodule=datamodule, ckpt_path=given_ckpt, weights_only=True)
         fitted = True
     elif cfg.get("train"):
         log.info("Matcher %s has nothing to train; skipping fit", cfg.model.get("matcher"))
@@ -93,7 +94,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
             ckpt_path = given_ckpt
         if fitted and ckpt_path is None:
             log.warning("No best checkpoint found; testing the current weights")
-        trainer.test(model=model, datamodule=datamodule, ckpt_path=ckpt_path)
+        trainer.test(model=model, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
         metrics.update({k: float(v) for k, v in trainer.callback_metrics.items()})
     return metrics
 

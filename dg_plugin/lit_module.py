@@ -103,3 +103,38 @@ class MatcherModule(LightningModule):
         checkpoint["matcher"] = self.hparams.matcher
         checkpoint["matcher_conf"] = dict(self.hparams.matcher_conf)
 
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse a checkpoint of another matcher or architecture, naming the mismatch.
+
+        Lightning calls this before loading the weights (``trainer.fit(ckpt_path=...)``,
+        ``load_from_checkpoint``). Differences of ``matcher_conf`` that leave every weight's
+        name and shape unchanged (e.g. ``filter_threshold``) are allowed: this module's value wins.
+        """
+        saved_matcher = checkpoint.get("matcher")
+        if saved_matcher is not None and saved_matcher != self.hparams.matcher:
+            raise ValueError(f"the checkpoint holds matcher {saved_matcher!r} but this module "
+                             f"builds {self.hparams.matcher!r}")
+        state = checkpoint.get("state_dict")
+        if state is None:
+            return
+        own = self.state_dict()
+        mismatched = sorted(set(own) ^ set(state)) + [
+            key for key in own if key in state and own[key].shape != state[key].shape]
+        if not mismatched:
+            return
+        saved_conf = dict(checkpoint.get("matcher_conf") or {})
+        conf = dict(self.hparams.matcher_conf)
+        unset = "<unset>"
+        differences = [f"{key}: checkpoint {saved_conf.get(key, unset)!r}, "
+                       f"model {conf.get(key, unset)!r}"
+                       for key in sorted(set(saved_conf) | set(conf))
+                       if saved_conf.get(key, unset) != conf.get(key, unset)]
+        first = mismatched[0]
+        detail = (f"{first}: checkpoint {tuple(state[first].shape)}, model "
+                  f"{tuple(own[first].shape)}" if first in state and first in own
+                  else f"{first} is in only one of them")
+        raise ValueError(f"the {self.hparams.matcher} checkpoint has another architecture than "
+                         f"this module; matcher_conf differs in "
+                         f"{'; '.join(differences) or 'nothing (the weights still differ)'}. "
+                         f"{len(mismatched)} weights do not fit, e.g. {detail}")
+

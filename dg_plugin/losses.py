@@ -74,3 +74,31 @@ def nll_loss(log_assignment: list[Tensor], gt_matches0: Tensor, gt_matches1: Ten
     logs = {"loss/total": total.detach(), "loss/match": match.detach(),
             "loss/unmatchable0": unmatchable0.detach(), "loss/unmatchable1": unmatchable1.detach()}
     return total, logs
+
+
+def deep_supervision_nll_loss(layer_log_assignments: list[list[Tensor]], gt_matches0: Tensor,
+                              gt_matches1: Tensor, ptr0: Tensor,
+                              ptr1: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    """:func:`nll_loss` of the assignment after every layer, averaged over the layers (LightGlue).
+
+    Args:
+        layer_log_assignments: one list per layer of B tensors ``(N_b + 1, M_b + 1)`` in the
+            layout of :func:`nll_loss`.
+        gt_matches0, gt_matches1, ptr0, ptr1: as for :func:`nll_loss`.
+
+    Returns:
+        The scalar mean over layers, and for logging the layer means of the :func:`nll_loss`
+        terms plus ``loss/last_layer``, the total of the last layer alone.
+    """
+    if len(layer_log_assignments) == 0:
+        raise ValueError("layer_log_assignments is empty; expected one entry per layer")
+    totals, logs = [], []
+    for log_assignment in layer_log_assignments:
+        total, terms = nll_loss(log_assignment, gt_matches0, gt_matches1, ptr0, ptr1)
+        totals.append(total)
+        logs.append(terms)
+    mean = torch.stack(totals).mean()
+    out = {key: torch.stack([terms[key] for terms in logs]).mean() for key in logs[0]}
+    out["loss/total"] = mean.detach()
+    out["loss/last_layer"] = logs[-1]["loss/total"]
+    return mean, out

@@ -20,7 +20,9 @@ ENTRY_POINT_GROUP = "dg_plugin.zoo"
 
 _MATCHERS: dict[str, Any] = {
     "dynamicglue": "dg_plugin.models.dynamicglue:DynamicGlue",
+    "lightglue": "dg_plugin.models.lightglue:LightGlue",
     "mnn": "dg_plugin.models.mnn:MutualNearestNeighbor",
+    "superglue": "dg_plugin.models.superglue:SuperGlue",
 }
 _DATAMODULES: dict[str, Any] = {
     "points": "datamodules.points:PointsDataModule",

@@ -18,6 +18,21 @@ SMALL_DATA = ["data.num_train=16", "data.num_val=8", "data.num_test=8", "data.ba
               "data.num_points=60"]
 SMALL_DG = ["model.matcher_conf.descriptor_dim=32", "model.matcher_conf.n_layers=2",
             "model.matcher_conf.num_heads=2", "model.matcher_conf.input_dim=256"]
+SMALL_MODELS = {
+    "dynamicglue": SMALL_DG,
+    "lightglue": ["model.matcher_conf.descriptor_dim=32", "model.matcher_conf.n_layers=2",
+                  "model.matcher_conf.num_heads=2"],
+    "superglue": ["model.matcher_conf.descriptor_dim=32", "model.matcher_conf.num_heads=2",
+                  "model.matcher_conf.gnn_layers=[self,cross]",
+                  "model.matcher_conf.keypoint_encoder=[16,32]",
+                  "model.matcher_conf.sinkhorn_iterations=20"],
+}
+
+
+def small_model_overrides(name: str) -> list[str]:
+    """``model=<name>`` plus the overrides that shrink it for CPU tests (none for baselines)."""
+    family = next((f for f in SMALL_MODELS if name.startswith(f)), None)
+    return [f"model={name}"] + (SMALL_MODELS[family] if family else [])
 
 
 def compose_train(overrides: list[str], output_dir: Path) -> DictConfig:

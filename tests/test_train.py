@@ -6,23 +6,19 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import CONF_DIR, SMALL_DATA, SMALL_DG
+from tests.conftest import CONF_DIR, SMALL_DATA, SMALL_DG, small_model_overrides
 from train import train
 
 MODEL_CONFIGS = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
 
 
-def _model_overrides(name: str) -> list[str]:
-    return [f"model={name}"] + (SMALL_DG if name.startswith("dynamicglue") else [])
-
-
 @pytest.mark.parametrize("name", MODEL_CONFIGS)
 def test_fast_dev_run_for_each_model(compose_cfg, name):
-    cfg = compose_cfg(_model_overrides(name) + SMALL_DATA + ["debug=fast_dev_run"])
+    cfg = compose_cfg(small_model_overrides(name) + SMALL_DATA + ["debug=fast_dev_run"])
     metrics = train(cfg)
     assert 0.0 <= metrics["test/auc@10"] <= 1.0
     assert metrics["test/num_pairs"] == 4  # fast_dev_run tests one batch of 4 pairs
-    if name.startswith("dynamicglue"):
+    if not name.startswith("mnn"):
         assert metrics["train/loss"] > 0
 
 

@@ -13,3 +13,6 @@ matching_metrics:
   output_dir: ${paths.output_dir}  # where metrics.json is written after test
   model_name: ${hydra:runtime.choices.model}
   data_name: ${hydra:runtime.choices.data}
+preemption:
+  _target_: callbacks.preemption.PreemptionCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints  # on SIGTERM, a checkpoint is saved here as last.ckpt

@@ -9,6 +9,34 @@ from torch import Tensor, nn
 
 from dg_plugin.batching import ensure_batched
 
+# Keypoints may lie this many pixels outside [0, W] x [0, H]: covers both the pixel-centre
+# ([-0.5, W - 0.5]) and the pixel-corner ([0, W]) conventions plus sub-pixel refinement.
+KEYPOINT_MARGIN_PX = 1.0
+
+
+def _check_keypoints_in_image(data: dict[str, Any], side: str) -> None:
+    """Keypoints must lie in ``[-m, W + m] x [-m, H + m]``, ``m = KEYPOINT_MARGIN_PX``, for
+    every pair whose ``image_size`` is given."""
+    size_key, kp_key = f"image_size{side}", f"keypoints{side}"
+    size = data.get(size_key)
+    kpts = data[kp_key]
+    if not isinstance(size, Tensor) or kpts.shape[0] == 0:
+        return
+    size = size.to(kpts.dtype)
+    if size.dim() == 1:
+        size = size[None]
+    if size.shape[-1] != 2 or not torch.isfinite(size).all() or not (size > 0).all():
+        raise ValueError(f"{size_key} must hold finite positive (W, H) pixels, got {size.tolist()}")
+    batch = data.get(f"batch{side}")
+    per_keypoint = size[batch] if batch is not None else size.expand(kpts.shape[0], 2)
+    outside = ((kpts < -KEYPOINT_MARGIN_PX) | (kpts > per_keypoint + KEYPOINT_MARGIN_PX)).any(-1)
+    if outside.any():
+        first = int(outside.nonzero()[0, 0])
+        raise ValueError(f"{kp_key}[{first}] = {kpts[first].tolist()} lies outside the image "
+                         f"{size_key} (W, H) = {per_keypoint[first].tolist()}; keypoints must be "
+                         f"in [-{KEYPOINT_MARGIN_PX:g}, W + {KEYPOINT_MARGIN_PX:g}] x "
+                         f"[-{KEYPOINT_MARGIN_PX:g}, H + {KEYPOINT_MARGIN_PX:g}] pixels")
+
 
 def check_pair_inputs(data: dict[str, Any], descriptor_dim: int | None = None,
                       need_time: bool = False) -> None:
@@ -18,6 +46,9 @@ def check_pair_inputs(data: dict[str, Any], descriptor_dim: int | None = None,
         data: a batch from :func:`dg_plugin.batching.collate_pairs`.
         descriptor_dim: the descriptor size the matcher expects, or None for any.
         need_time: require ``t0`` and ``t1``.
+
+    Keypoints outside the image by more than ``KEYPOINT_MARGIN_PX`` are an error when
+    ``image_size0/1`` is given; descriptors of the two images must have the same dim.
     """
     for side in "01":
         kp_key, desc_key = f"keypoints{side}", f"descriptors{side}"
@@ -44,6 +75,10 @@ def check_pair_inputs(data: dict[str, Any], descriptor_dim: int | None = None,
                                  f"pass it, or t0 = t1 for a stereo pair")
             if not torch.isfinite(torch.as_tensor(data[t_key], dtype=torch.float64)).all():
                 raise ValueError(f"{t_key} contains NaN or inf values")
+        _check_keypoints_in_image(data, side)
+    dim0, dim1 = data["descriptors0"].shape[-1], data["descriptors1"].shape[-1]
+    if dim0 != dim1:
+        raise ValueError(f"descriptors0 has dim {dim0} but descriptors1 has dim {dim1}")
 
 
 class Matcher(nn.Module):

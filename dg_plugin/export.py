@@ -1,0 +1,148 @@
+"""Export a matcher to a folder that loads without pickle: ``model.safetensors`` + ``config.json``.
+
+::
+
+    python -m dg_plugin.export runs/.../checkpoints/last.ckpt exported/ [--onnx]
+
+``config.json`` holds ``matcher`` (zoo name), ``matcher_conf`` (constructor arguments),
+``descriptor_dim`` (size of the input descriptors the matcher expects; null = any),
+``dg_plugin_version`` and ``format_version``. ``dg_plugin.load_matcher(folder)`` reads it back.
+
+``--onnx`` also writes ``assignment_head.onnx`` (DynamicGlue: final node embeddings
+``nodes0 (N, d)``, ``nodes1 (M, d)`` -> log assignment ``(N+1, M+1)``) or ``mnn.onnx`` (MNN:
+``descriptors0 (N, D)``, ``descriptors1 (M, D)`` -> ``matches0 (N,)``, ``matching_scores0 (N,)``).
+DynamicGlue's graph construction (k-NN / top-k edges, the weighted 8-point fit whose eigen
+decomposition ONNX lacks) and PyG's scatter-based attention are not exported: run those in
+PyTorch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+from torch import Tensor, nn
+
+import dg_plugin
+from dg_plugin.api import CONFIG_FILE, WEIGHTS_FILE, PairMatcher, load_matcher
+
+FORMAT_VERSION = 1
+
+
+def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,
+                   onnx: bool = False) -> Path:
+    """Write ``model.safetensors`` and ``config.json`` (and ONNX files) for a matcher.
+
+    Args:
+        source: a checkpoint, an exported folder, a zoo name, or a loaded :class:`PairMatcher`.
+        out_dir: the folder to write (created).
+        onnx: also export the ONNX-traceable part (see the module docstring); needs ``onnx``.
+
+    Returns:
+        ``out_dir`` as a Path.
+    """
+    from safetensors.torch import save_file
+
+    matcher = source if isinstance(source, PairMatcher) else load_matcher(source)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    state_dict = {key: value.detach().cpu().contiguous()
+                  for key, value in matcher.matcher.state_dict().items()}
+    save_file(state_dict, str(out_dir / WEIGHTS_FILE),
+              metadata={"matcher": matcher.name, "dg_plugin_version": dg_plugin.__version__})
+    config = {
+        "matcher": matcher.name,
+        "matcher_conf": matcher.conf,
+        "descriptor_dim": matcher.descriptor_dim,
+        "dg_plugin_version": dg_plugin.__version__,
+        "trained_with_dg_plugin_version": matcher.version,
+        "format_version": FORMAT_VERSION,
+    }
+    (out_dir / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
+    if onnx:
+        export_onnx(matcher, out_dir)
+    return out_dir
+
+
+# ONNX -----------------------------------------------------------------------------------------
+
+class _MutualNearestNeighborOnnx(nn.Module):
+    """MNN on L2-normalised descriptors (the ratio test is not exported)."""
+
+    def __init__(self, normalize: bool) -> None:
+        super().__init__()
+        self.normalize = normalize
+
+    def forward(self, descriptors0: Tensor, descriptors1: Tensor) -> tuple[Tensor, Tensor]:
+        if self.normalize:
+            descriptors0 = nn.functional.normalize(descriptors0, dim=-1)
+            descriptors1 = nn.functional.normalize(descriptors1, dim=-1)
+        distance = torch.cdist(descriptors0, descriptors1)
+        best1 = distance.argmin(dim=1)
+        best0 = distance.argmin(dim=0)
+        index0 = torch.arange(descriptors0.shape[0])
+        mutual = best0[best1] == index0
+        matches0 = torch.where(mutual, best1, torch.full_like(best1, -1))
+        best_distance = distance.min(dim=1).values
+        scores0 = torch.where(mutual, (1.0 - best_distance.square() / 2).clamp(0.0, 1.0),
+                              torch.zeros_like(best_distance))
+        return matches0, scores0
+
+
+class _AssignmentHeadOnnx(nn.Module):
+    def __init__(self, head: nn.Module) -> None:
+        super().__init__()
+        self.head = head
+
+    def forward(self, nodes0: Tensor, nodes1: Tensor) -> Tensor:
+        return self.head(nodes0, nodes1)[0]
+
+
+def export_onnx(matcher: PairMatcher, out_dir: str | Path) -> Path:
+    """Export the ONNX-traceable part of ``matcher`` into ``out_dir``; return the file."""
+    try:
+        import onnx  # noqa: F401  (torch.onnx.export needs it)
+    except ImportError as error:
+        raise ImportError("ONNX export needs the `onnx` package: pip install onnx") from error
+    out_dir = Path(out_dir)
+    inner = matcher.matcher.cpu()
+    if matcher.name == "mnn":
+        if getattr(inner, "ratio_threshold", None) is not None:
+            raise NotImplementedError("ONNX export of MNN with a ratio test is not implemented")
+        module: nn.Module = _MutualNearestNeighborOnnx(inner.normalize)
+        dim = 128
+        names, outputs, path = (["descriptors0", "descriptors1"],
+                                ["matches0", "matching_scores0"], out_dir / "mnn.onnx")
+    elif hasattr(inner, "head"):
+        module = _AssignmentHeadOnnx(inner.head)
+        dim = inner.descriptor_dim
+        names, outputs, path = (["nodes0", "nodes1"], ["log_assignment"],
+                                out_dir / "assignment_head.onnx")
+    else:
+        raise NotImplementedError(f"ONNX export is not implemented for matcher {matcher.name!r}")
+    example = (torch.randn(7, dim), torch.randn(5, dim))
+    dynamic_axes: dict[str, dict[int, str]] = {names[0]: {0: "N"}, names[1]: {0: "M"}}
+    if matcher.name == "mnn":
+        dynamic_axes = {names[0]: {0: "N", 1: "D"}, names[1]: {0: "M", 1: "D"}}
+    torch.onnx.export(module.eval(), example, str(path), input_names=names, output_names=outputs,
+                      dynamic_axes=dynamic_axes, dynamo=False)
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> Any:
+    parser = argparse.ArgumentParser(prog="python -m dg_plugin.export", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint", help="a .ckpt file, an exported folder or a zoo name")
+    parser.add_argument("out_dir", help="folder to write model.safetensors and config.json into")
+    parser.add_argument("--onnx", action="store_true", help="also write the ONNX-traceable part")
+    args = parser.parse_args(argv)
+    out_dir = export_matcher(args.checkpoint, args.out_dir, onnx=args.onnx)
+    print(f"exported {args.checkpoint} to {out_dir}")
+    return out_dir
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,383 @@
+"""LightGlue (Lindenberger, Sarlin, Pollefeys, ICCV 2023): dense self / cross attention with
+rotary keypoint encoding, a dual-softmax assignment head after every layer, early stopping and
+point pruning.
+
+Read top to bottom: the rotary positional encoding, the attention blocks, the adaptive-depth and
+-width rules, the model, and :func:`load_kornia_state_dict`, which maps the weights of the peer
+implementation ``kornia.feature.LightGlue`` onto this one (used by the equivalence test).
+
+Per pair, with ``x`` the (projected) descriptors and ``p`` the keypoints normalised to
+``(k - size / 2) / (max(size) / 2)``::
+
+    R(p)          = rotations by the angles W_r p (learned Fourier features)
+    self block:   x = x + FFN([x, Merge(Attn(R(p) Q x, R(p) K x, V x))])     same image
+    cross block:  x = x + FFN([x, Merge(Attn(QK x, QK y, V y))])             other image, both ways
+    head l:       S = <P x_i, P y_j> / sqrt(d),  log P = dual log-softmax + log-sigmoid matchability
+
+``FFN = Linear(2d, 2d) -> LayerNorm -> GELU -> Linear(2d, d)``; every block's weights are shared
+by the two images. The head is :class:`dg_plugin.models.dynamicglue.AssignmentHead` (LightGlue
+scales both projected descriptors by ``d^-1/4``, i.e. the dot product by ``d^-1/2``, the same).
+
+Adaptivity (only at inference, ``model.eval()``; training always runs every layer on every
+point, as LightGlue does): after layer ``l < L - 1`` a confidence token ``c_i = sigmoid(w_l .
+x_i)`` is computed for every remaining point. With ``depth_confidence > 0`` the pair stops when
+the fraction of confident points (``c_i >= 0.8 + 0.1 exp(-4 l / L)``, counted against all
+``N + M`` keypoints) exceeds ``depth_confidence``; the head of layer ``l`` then gives the result.
+With ``width_confidence > 0`` a point is pruned when its matchability ``sigma_i`` under head
+``l`` is at most ``1 - width_confidence`` and it is confident (a point is never pruned on an
+unconfident token; without early stopping there are no tokens and matchability alone decides).
+A pruned point is unmatched: its row of ``log_assignment`` holds ``-inf`` and its dustbin entry 0.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from dg_plugin.batching import ensure_batched, pair_slices
+from dg_plugin.losses import deep_supervision_nll_loss, nll_loss
+from dg_plugin.models.base import Matcher, check_pair_inputs
+from dg_plugin.models.dynamicglue import AssignmentHead, mutual_matches
+
+
+def normalize_keypoints_lightglue(keypoints: Tensor, image_size: Tensor) -> Tensor:
+    """``(N, 2)`` pixels (x, y) -> ``(k - size / 2) / (max(size) / 2)``, [-1, 1] in the image.
+
+    Args:
+        keypoints: ``(N, 2)`` pixels (x, y).
+        image_size: ``(2,)`` (W, H).
+    """
+    size = image_size.to(keypoints)
+    return (keypoints - size / 2) / (size.max() / 2)
+
+
+class RotaryEncoding(nn.Module):
+    """Learned Fourier features used as rotary embeddings: ``head_dim / 2`` angles per keypoint.
+
+    ``angles = W_r p`` with ``W_r`` initialised from ``N(0, gamma^-2)``; channel pair
+    ``(2k, 2k+1)`` of every query / key is rotated by angle ``k``.
+    """
+
+    def __init__(self, coordinate_dim: int, head_dim: int, gamma: float = 1.0) -> None:
+        super().__init__()
+        if head_dim % 2 != 0:
+            raise ValueError(f"head dim {head_dim} (descriptor_dim / num_heads) must be even "
+                             f"for the rotary encoding")
+        self.frequencies = nn.Linear(coordinate_dim, head_dim // 2, bias=False)
+        nn.init.normal_(self.frequencies.weight, mean=0.0, std=gamma ** -2)
+
+    def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """``points (N, c)`` -> ``cos, sin`` of the angles, each ``(N, head_dim / 2)``."""
+        angles = self.frequencies(points)
+        return angles.cos(), angles.sin()
+
+
+def rotate(x: Tensor, rotation: tuple[Tensor, Tensor]) -> Tensor:
+    """Rotate channel pairs ``(2k, 2k+1)`` of ``x (H, N, head_dim)`` by ``rotation (cos, sin)``."""
+    cos, sin = rotation
+    pairs = x.unflatten(-1, (-1, 2))
+    even, odd = pairs[..., 0], pairs[..., 1]
+    return torch.stack([even * cos - odd * sin, even * sin + odd * cos], -1).flatten(-2)
+
+
+def feed_forward(dim: int) -> nn.Sequential:
+    """The update MLP of both blocks: ``[x, message] (2d) -> d``."""
+    return nn.Sequential(nn.Linear(2 * dim, 2 * dim), nn.LayerNorm(2 * dim), nn.GELU(),
+                         nn.Linear(2 * dim, dim))
+
+
+class SelfBlock(nn.Module):
+    """Self attention within one image, rotary encoding on queries and keys."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.query = nn.Linear(dim, dim)
+        self.key = nn.Linear(dim, dim)
+        self.value = nn.Linear(dim, dim)
+        self.merge = nn.Linear(dim, dim)
+        self.ffn = feed_forward(dim)
+
+    def _heads(self, x: Tensor) -> Tensor:
+        return x.unflatten(-1, (self.num_heads, -1)).transpose(0, 1)  # (H, N, head_dim)
+
+    def forward(self, x: Tensor, rotation: tuple[Tensor, Tensor]) -> Tensor:
+        """``x (N, d)`` and the rotation of its keypoints -> updated ``(N, d)``."""
+        query = rotate(self._heads(self.query(x)), rotation)
+        key = rotate(self._heads(self.key(x)), rotation)
+        context = F.scaled_dot_product_attention(query, key, self._heads(self.value(x)))
+        message = self.merge(context.transpose(0, 1).flatten(-2))
+        return x + self.ffn(torch.cat([x, message], -1))
+
+
+class CrossBlock(nn.Module):
+    """Bidirectional cross attention: one shared query/key projection, both directions at once."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.query_key = nn.Linear(dim, dim)
+        self.value = nn.Linear(dim, dim)
+        self.merge = nn.Linear(dim, dim)
+        self.ffn = feed_forward(dim)
+
+    def _heads(self, x: Tensor) -> Tensor:
+        return x.unflatten(-1, (self.num_heads, -1)).transpose(0, 1)
+
+    def forward(self, x0: Tensor, x1: Tensor) -> tuple[Tensor, Tensor]:
+        """``x0 (N, d)``, ``x1 (M, d)`` -> both updated."""
+        qk0, qk1 = self._heads(self.query_key(x0)), self._heads(self.query_key(x1))
+        value0, value1 = self._heads(self.value(x0)), self._heads(self.value(x1))
+        context0 = F.scaled_dot_product_attention(qk0, qk1, value1)
+        context1 = F.scaled_dot_product_attention(qk1, qk0, value0)
+        message0 = self.merge(context0.transpose(0, 1).flatten(-2))
+        message1 = self.merge(context1.transpose(0, 1).flatten(-2))
+        return (x0 + self.ffn(torch.cat([x0, message0], -1)),
+                x1 + self.ffn(torch.cat([x1, message1], -1)))
+
+
+class TransformerLayer(nn.Module):
+    """Self attention in each image, then cross attention."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.self_block = SelfBlock(dim, num_heads)
+        self.cross_block = CrossBlock(dim, num_heads)
+
+    def forward(self, x0: Tensor, x1: Tensor, rotation0: tuple[Tensor, Tensor],
+                rotation1: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        return self.cross_block(self.self_block(x0, rotation0), self.self_block(x1, rotation1))
+
+
+def confidence_threshold(layer: int, n_layers: int) -> float:
+    """LightGlue's token-confidence threshold after layer ``layer``: ``0.8 + 0.1 exp(-4 l / L)``."""
+    return min(max(0.8 + 0.1 * math.exp(-4.0 * layer / n_layers), 0.0), 1.0)
+
+
+class LightGlue(Matcher):
+    """The LightGlue matcher (see the module docstring), one pair at a time.
+
+    Inputs: a pair or batch in the layout of :mod:`dg_plugin.batching` with ``keypoints0/1``,
+    ``descriptors0/1 (., input_dim)`` and ``image_size0/1`` (W, H). Outputs (local indices):
+    ``matches0/1`` (-1 unmatched), ``matching_scores0/1`` (``P`` of the match, 0 unmatched),
+    ``log_assignment`` (B tensors ``(N_b + 1, M_b + 1)``, the head of the last layer run),
+    ``stop`` ``(B,)`` layers run per pair, ``layers0/1`` ``(N_total,)`` layers each keypoint
+    went through (smaller when pruned), and, when every layer ran on every point (training, or
+    adaptivity off), ``layer_log_assignments``: one such list per layer, for the loss.
+
+    Args:
+        descriptor_dim: width ``d`` of the embeddings; a multiple of ``2 * num_heads``.
+        input_dim: descriptor size of the input; None means ``descriptor_dim``, otherwise a
+            learned linear projection ``input_dim -> descriptor_dim``.
+        n_layers: number of (self, cross) layers, each with its own assignment head.
+        num_heads: attention heads.
+        filter_threshold: minimum ``P_ij`` of a returned match.
+        depth_confidence: early-stopping ratio of confident points; -1 disables.
+        width_confidence: prune points with matchability ``<= 1 - width_confidence``; -1 disables.
+    """
+
+    trainable = True
+
+    def __init__(self, *, descriptor_dim: int = 256, input_dim: int | None = None,
+                 n_layers: int = 9, num_heads: int = 4, filter_threshold: float = 0.1,
+                 depth_confidence: float = 0.95, width_confidence: float = 0.99) -> None:
+        super().__init__()
+        if descriptor_dim % num_heads != 0:
+            raise ValueError(f"descriptor_dim {descriptor_dim} is not a multiple of "
+                             f"num_heads {num_heads}")
+        self.descriptor_dim = descriptor_dim
+        self.input_dim = descriptor_dim if input_dim is None else input_dim
+        self.n_layers = n_layers
+        self.num_heads = num_heads
+        self.filter_threshold = filter_threshold
+        self.depth_confidence = depth_confidence
+        self.width_confidence = width_confidence
+
+        self.input_projection = (nn.Identity() if self.input_dim == descriptor_dim
+                                 else nn.Linear(self.input_dim, descriptor_dim))
+        self.positional_encoding = RotaryEncoding(2, descriptor_dim // num_heads)
+        self.layers = nn.ModuleList(TransformerLayer(descriptor_dim, num_heads)
+                                    for _ in range(n_layers))
+        self.heads = nn.ModuleList(AssignmentHead(descriptor_dim) for _ in range(n_layers))
+        self.confidence = nn.ModuleList(nn.Linear(descriptor_dim, 1) for _ in range(n_layers - 1))
+        self.confidence_thresholds = [confidence_threshold(i, n_layers) for i in range(n_layers)]
+
+    # Adaptivity -----------------------------------------------------------------------------
+
+    def _adaptive(self) -> bool:
+        return not self.training and (self.depth_confidence > 0 or self.width_confidence > 0)
+
+    def _token_confidence(self, layer: int, x: Tensor) -> Tensor:
+        # Detached: the confidence classifier must not change the matcher it judges.
+        return torch.sigmoid(self.confidence[layer](x.detach())).squeeze(-1)
+
+    def _should_stop(self, confidence0: Tensor, confidence1: Tensor, layer: int,
+                     num_points: int) -> bool:
+        threshold = self.confidence_thresholds[layer]
+        unconfident = (confidence0 < threshold).sum() + (confidence1 < threshold).sum()
+        return bool(1.0 - unconfident.item() / num_points > self.depth_confidence)
+
+    def _keep(self, layer: int, x: Tensor, confidence: Tensor | None) -> Tensor:
+        matchability = torch.sigmoid(self.heads[layer].matchability(x)).squeeze(-1)
+        keep = matchability > 1 - self.width_confidence
+        if confidence is not None:
+            keep = keep | (confidence <= self.confidence_thresholds[layer])
+        return keep
+
+    # Model ----------------------------------------------------------------------------------
+
+    def _match_pair(self, keypoints0: Tensor, keypoints1: Tensor, descriptors0: Tensor,
+                    descriptors1: Tensor, size0: Tensor, size1: Tensor) -> dict[str, Any]:
+        n, m = keypoints0.shape[0], keypoints1.shape[0]
+        x0, x1 = self.input_projection(descriptors0), self.input_projection(descriptors1)
+        layers0 = torch.full((n,), self.n_layers, dtype=torch.long, device=x0.device)
+        layers1 = torch.full((m,), self.n_layers, dtype=torch.long, device=x0.device)
+        if n == 0 or m == 0:  # nothing to attend to: no layer runs
+            assignment = self.heads[-1](x0, x1)[0]
+            return {"log_assignment": assignment, "layers": [assignment] * self.n_layers,
+                    "stop": self.n_layers, "layers0": layers0, "layers1": layers1}
+        rotation0 = self.positional_encoding(normalize_keypoints_lightglue(keypoints0, size0))
+        rotation1 = self.positional_encoding(normalize_keypoints_lightglue(keypoints1, size1))
+        adaptive = self._adaptive()
+        early_stop = adaptive and self.depth_confidence > 0
+        prune = adaptive and self.width_confidence > 0
+        index0 = torch.arange(n, device=x0.device)
+        index1 = torch.arange(m, device=x0.device)
+        per_layer: list[Tensor] = []
+        for layer in range(self.n_layers):
+            x0, x1 = self.layers[layer](x0, x1, rotation0, rotation1)
+            if not adaptive:
+                per_layer.append(self.heads[layer](x0, x1)[0])
+                continue
+            if layer == self.n_layers - 1:
+                break
+            confidence0 = confidence1 = None
+            if early_stop:
+                confidence0 = self._token_confidence(layer, x0)
+                confidence1 = self._token_confidence(layer, x1)
+                if self._should_stop(confidence0, confidence1, layer, n + m):
+                    break
+            if prune:
+                keep0 = self._keep(layer, x0, confidence0)
+                keep1 = self._keep(layer, x1, confidence1)
+                layers0[index0[~keep0]] = layer + 1
+                layers1[index1[~keep1]] = layer + 1
+                index0, x0 = index0[keep0], x0[keep0]
+                index1, x1 = index1[keep1], x1[keep1]
+                rotation0 = (rotation0[0][keep0], rotation0[1][keep0])
+                rotation1 = (rotation1[0][keep1], rotation1[1][keep1])
+        stop = layer + 1
+        layers0.clamp_(max=stop)
+        layers1.clamp_(max=stop)
+        if not adaptive:
+            return {"log_assignment": per_layer[-1], "layers": per_layer, "stop": stop,
+                    "layers0": layers0, "layers1": layers1}
+        kept = self.heads[layer](x0, x1)[0]
+        if index0.numel() == n and index1.numel() == m:
+            assignment = kept
+        else:  # pruned points are certainly unmatched
+            assignment = kept.new_full((n + 1, m + 1), -math.inf)
+            assignment[n, m] = 0.0
+            assignment[:n, m] = 0.0
+            assignment[n, :m] = 0.0
+            assignment[index0[:, None], index1[None, :]] = kept[:-1, :-1]
+            assignment[index0, m] = kept[:-1, -1]
+            assignment[n, index1] = kept[-1, :-1]
+        return {"log_assignment": assignment, "layers": None, "stop": stop,
+                "layers0": layers0, "layers1": layers1}
+
+    def match(self, data: dict[str, Any]) -> dict[str, Any]:
+        """Match a batch (see :mod:`dg_plugin.batching`); the outputs of the class docstring."""
+        check_pair_inputs(data, descriptor_dim=self.input_dim)
+        num_pairs = data["ptr0"].numel() - 1
+        for side in "01":
+            size = data.get(f"image_size{side}")
+            if not isinstance(size, Tensor) or tuple(size.shape) != (num_pairs, 2):
+                raise ValueError(f"image_size{side} (W, H) of shape (B, 2) = ({num_pairs}, 2) "
+                                 f"is needed to normalise the keypoints")
+        outputs: dict[str, list[Tensor]] = {key: [] for key in (
+            "matches0", "matches1", "matching_scores0", "matching_scores1", "layers0", "layers1")}
+        log_assignment, per_layer, stops = [], [], []
+        for b, (pair0, pair1) in enumerate(zip(pair_slices(data["ptr0"]),
+                                               pair_slices(data["ptr1"]))):
+            result = self._match_pair(data["keypoints0"][pair0], data["keypoints1"][pair1],
+                                      data["descriptors0"][pair0], data["descriptors1"][pair1],
+                                      data["image_size0"][b], data["image_size1"][b])
+            log_assignment.append(result["log_assignment"])
+            per_layer.append(result["layers"])
+            stops.append(result["stop"])
+            matches = mutual_matches(result["log_assignment"][:-1, :-1], self.filter_threshold)
+            for key, value in zip(("matches0", "matches1", "matching_scores0",
+                                   "matching_scores1"), matches):
+                outputs[key].append(value)
+            outputs["layers0"].append(result["layers0"])
+            outputs["layers1"].append(result["layers1"])
+        pred: dict[str, Any] = {key: torch.cat(values) for key, values in outputs.items()}
+        pred["log_assignment"] = log_assignment
+        pred["stop"] = torch.tensor(stops, dtype=torch.long)
+        if all(layers is not None for layers in per_layer):
+            pred["layer_log_assignments"] = [[layers[i] for layers in per_layer]
+                                             for i in range(self.n_layers)]
+        return pred
+
+    def loss(self, pred: dict[str, Any], data: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
+        """Deep supervision: :func:`dg_plugin.losses.nll_loss` after every layer, averaged
+        (:func:`dg_plugin.losses.deep_supervision_nll_loss`). Without per-layer outputs (an
+        adaptive inference pass) the NLL of the final ``log_assignment``."""
+        data = ensure_batched(data)
+        for key in ("gt_matches0", "gt_matches1"):
+            if key not in data:
+                raise ValueError(f"{key} is needed for the loss but missing from the batch")
+        args = (data["gt_matches0"], data["gt_matches1"], data["ptr0"], data["ptr1"])
+        if "layer_log_assignments" in pred:
+            return deep_supervision_nll_loss(pred["layer_log_assignments"], *args)
+        return nll_loss(pred["log_assignment"], *args)
+
+
+def load_kornia_state_dict(model: LightGlue, state_dict: dict[str, Tensor]) -> None:
+    """Load the weights of a ``kornia.feature.LightGlue`` of the same configuration.
+
+    Kornia (like cvg/LightGlue) packs self-attention queries, keys and values into one
+    ``Wqkv`` whose outputs are ordered (head, channel, q/k/v); this model keeps three
+    projections. Raises if a key is left over or missing on either side.
+
+    Args:
+        model: the model to fill, built with the same ``descriptor_dim``, ``input_dim``,
+            ``n_layers`` and ``num_heads``.
+        state_dict: ``kornia_model.state_dict()``.
+    """
+    dim, heads = model.descriptor_dim, model.num_heads
+    ours: dict[str, Tensor] = {}
+    renames = {"self_attn.out_proj": "self_block.merge", "self_attn.ffn": "self_block.ffn",
+               "cross_attn.to_qk": "cross_block.query_key", "cross_attn.to_v": "cross_block.value",
+               "cross_attn.to_out": "cross_block.merge", "cross_attn.ffn": "cross_block.ffn"}
+    for key, value in state_dict.items():
+        parts = key.split(".")
+        if key == "confidence_thresholds":
+            continue  # derived from n_layers here
+        if key.startswith("input_proj."):
+            ours["input_projection." + parts[-1]] = value
+        elif key == "posenc.Wr.weight":
+            ours["positional_encoding.frequencies.weight"] = value
+        elif parts[0] == "log_assignment":
+            name = {"final_proj": "projection", "matchability": "matchability"}[parts[2]]
+            ours[f"heads.{parts[1]}.{name}.{parts[3]}"] = value
+        elif parts[0] == "token_confidence":
+            ours[f"confidence.{parts[1]}.{parts[-1]}"] = value
+        elif parts[0] == "transformers" and parts[2:4] == ["self_attn", "Wqkv"]:
+            packed = value.reshape(heads, dim // heads, 3, *value.shape[1:])
+            for index, name in enumerate(("query", "key", "value")):
+                ours[f"layers.{parts[1]}.self_block.{name}.{parts[-1]}"] = \
+                    packed[:, :, index].reshape(dim, *value.shape[1:])
+        elif parts[0] == "transformers":
+            block = ".".join(parts[2:4])
+            if block not in renames:
+                raise KeyError(f"unexpected kornia LightGlue weight {key!r}")
+            ours[".".join(["layers", parts[1], renames[block], *parts[4:]])] = value
+        else:
+            raise KeyError(f"unexpected kornia LightGlue weight {key!r}")
+    model.load_state_dict(ours, strict=True)
