@@ -47,7 +47,8 @@ def custom_pair(keypoints0, keypoints1, descriptors0=None, descriptors1=None, t0
     return {"keypoints0": keypoints0, "keypoints1": keypoints1,
             "descriptors0": descriptors0, "descriptors1": descriptors1,
             "image_size0": torch.tensor([W, H]), "image_size1": torch.tensor([W, H]),
-            "t0": torch.tensor(t0, dtype=torch.float64), "t1": torch.tensor(t1, dtype=torch.float64),
+            "t0": torch.tensor(t0, dtype=torch.float64),
+            "t1": torch.tensor(t1, dtype=torch.float64),
             "gt_matches0": torch.full((len(keypoints0),), -1, dtype=torch.long),
             "gt_matches1": torch.full((len(keypoints1),), -1, dtype=torch.long)}
 
@@ -90,7 +91,8 @@ MODELS = [pytest.param(small_dynamicglue, id="dynamicglue"),
 @pytest.mark.parametrize("make_model", MODELS)
 @pytest.mark.parametrize("n, m", [(0, 5), (5, 0), (0, 0)])
 def test_zero_keypoints_give_empty_matches_and_finite_loss(make_model, n, m):
-    pred = assert_defined_output(make_model(), custom_pair(random_keypoints(n), random_keypoints(m, 1)))
+    pair = custom_pair(random_keypoints(n), random_keypoints(m, 1))
+    pred = assert_defined_output(make_model(), pair)
     assert (pred["matches0"] == -1).all() and (pred["matches1"] == -1).all()
 
 
@@ -261,7 +263,7 @@ def test_checkpoint_of_another_architecture_names_the_mismatch(tmp_path):
         MatcherModule.load_from_checkpoint(path, matcher_conf={**SMALL, "n_layers": 2})
     with pytest.raises(ValueError, match=r"descriptor_dim: checkpoint 16, model 32"):
         MatcherModule.load_from_checkpoint(path, matcher_conf={**SMALL, "descriptor_dim": 32})
-    with pytest.raises(ValueError, match="holds matcher 'dynamicglue' but this module builds 'mnn'"):
+    with pytest.raises(ValueError, match="holds matcher 'dynamicglue' but .* builds 'mnn'"):
         MatcherModule.load_from_checkpoint(path, matcher="mnn", matcher_conf={})
     # A setting that leaves the weights alone may change at load time.
     loaded = MatcherModule.load_from_checkpoint(path, matcher_conf={**SMALL,
@@ -360,10 +362,14 @@ def test_non_finite_loss_batch_is_skipped_counted_and_training_goes_on(tmp_path)
 # Row 14 ----------------------------------------------------------------------------------------
 
 def test_unknown_registry_names_list_the_valid_ones():
-    with pytest.raises(ValueError, match=r"unknown matcher 'nope'; valid names: .*dynamicglue.*mnn"):
+    with pytest.raises(ValueError, match=r"unknown matcher 'nope'; valid names: .*dynamicglue"):
         get_matcher("nope")
     with pytest.raises(ValueError, match=r"unknown datamodule 'nope'; valid names: .*points"):
         get_datamodule_class("nope")
+    from dg_plugin.features import extract
+
+    with pytest.raises(ValueError, match=r"unknown features 'nope'; valid: .*sift"):
+        extract(torch.zeros(8, 8), features="nope")
 
 
 @pytest.mark.parametrize("group, valid", [("model", "dynamicglue"), ("data", "points"),

@@ -43,13 +43,17 @@ def synthetic_pair(n, m, seed=0, with_k=False, dim=DIM):
     new_index = np.argsort(permutation)  # old image-1 index -> shuffled index
     gt_matches0[:common] = new_index[:common]
     gt_matches1[new_index[:common]] = np.arange(common)
+    # Projected points may leave K's 320 x 240 frame; declare a frame that holds every keypoint
+    # (check_pair_inputs rejects keypoints outside the image).
+    frame = torch.tensor(np.maximum([320.0, 240.0], np.ceil(np.concatenate(
+        [pixels0[:n], pixels1_all]).max(0, initial=0.0))), dtype=torch.float32)
     pair = {
         "keypoints0": torch.tensor(pixels0[:n], dtype=torch.float32),
         "keypoints1": torch.tensor(pixels1_all[permutation], dtype=torch.float32),
         "descriptors0": torch.tensor(descriptors0, dtype=torch.float32),
         "descriptors1": torch.tensor(descriptors1[permutation], dtype=torch.float32),
-        "image_size0": torch.tensor([320.0, 240.0]),
-        "image_size1": torch.tensor([320.0, 240.0]),
+        "image_size0": frame,
+        "image_size1": frame.clone(),
         "t0": torch.tensor(1.0),
         "t1": torch.tensor(1.2),
         "gt_matches0": torch.tensor(gt_matches0),

@@ -79,7 +79,8 @@ def finish(process: subprocess.Popen, timeout: float = 300.0) -> int:
 
 
 def stall_overrides(marker: Path, **where: int) -> list[str]:
-    return ["+callbacks.stall._target_=tests.test_resume.Stall", f"+callbacks.stall.marker={marker}",
+    return ["+callbacks.stall._target_=tests.test_resume.Stall",
+            f"+callbacks.stall.marker={marker}",
             *(f"+callbacks.stall.{key}={value}" for key, value in where.items())]
 
 
@@ -116,7 +117,8 @@ def test_killed_run_resumed_from_last_matches_an_uninterrupted_run(tmp_path):
     wait_for(marker, killed)
     killed.send_signal(signal.SIGKILL)
     assert killed.wait(timeout=30) == -signal.SIGKILL
-    assert load(killed_dir / "checkpoints" / "last.ckpt")["epoch"] == 0
+    at_kill = load(killed_dir / "checkpoints" / "last.ckpt")
+    assert at_kill["epoch"] == 0 and at_kill["global_step"] == 4
     resumed = start_train([*BASE, "trainer.max_epochs=2", "ckpt_path=last"], killed_dir)
     assert finish(straight) == 0 and finish(resumed) == 0
     final_straight = load(straight_dir / "checkpoints" / "last.ckpt")
@@ -124,11 +126,9 @@ def test_killed_run_resumed_from_last_matches_an_uninterrupted_run(tmp_path):
     assert final_straight["global_step"] == final_resumed["global_step"] == 8
     for key, value in final_straight["state_dict"].items():
         assert torch.allclose(final_resumed["state_dict"][key], value, rtol=0, atol=1e-6), key
-    # The weights did move in epoch 1, so the comparison is not of two epoch-0 checkpoints.
-    epoch0 = load(next((killed_dir / "checkpoints").glob("epoch_000.ckpt")))["state_dict"] \
-        if list((killed_dir / "checkpoints").glob("epoch_000.ckpt")) else None
-    if epoch0 is not None:
-        assert any(not torch.equal(epoch0[k], v) for k, v in final_straight["state_dict"].items())
+    # Epoch 1 moved the weights, so this compares two trainings, not two epoch-0 checkpoints.
+    assert any(not torch.equal(at_kill["state_dict"][key], value)
+               for key, value in final_straight["state_dict"].items())
 
 
 def test_sigterm_saves_a_checkpoint_before_exit(tmp_path):

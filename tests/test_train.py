@@ -69,3 +69,19 @@ def test_mnn_skips_fit_and_tests(compose_cfg, tmp_path):
     assert "train/loss" not in metrics
     assert not (tmp_path / "checkpoints").exists()
     assert metrics["test/num_pairs"] == 8
+
+
+def test_short_training_rejects_moving_keypoints_better_than_mnn(compose_cfg, tmp_path):
+    """~2 minutes of CPU training: DynamicGlue already matches far fewer moving keypoints."""
+    data = ["data.num_train=1200", "data.num_val=8", "data.num_test=32", "data.batch_size=8",
+            "data.num_points=150"]
+    dg = train(compose_cfg(["model=dynamicglue", "model.matcher_conf.descriptor_dim=64",
+                            "model.matcher_conf.n_layers=3", "model.matcher_conf.num_heads=2",
+                            "model.matcher_conf.input_dim=256", "model.optimizer.lr=1e-3",
+                            "trainer.max_epochs=1", "logger=csv"] + data))
+    mnn = train(compose_cfg(["model=mnn"] + data))
+    assert mnn["test/k_mov"] > 0.8  # appearance alone cannot tell moving from static
+    assert dg["test/k_mov"] < 0.5 * mnn["test/k_mov"], (dg, mnn)
+    assert dg["test/m_mov"] < mnn["test/m_mov"]
+    # ... while still matching the static scene, not by refusing to match at all.
+    assert dg["test/matching_score"] > 0.2 and dg["test/precision"] > 0.7

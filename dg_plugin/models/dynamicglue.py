@@ -41,6 +41,23 @@ from dg_plugin.losses import nll_loss
 from dg_plugin.models.base import Matcher, check_pair_inputs
 
 EDGE_DIM = 5
+# Fixed affine scaling of the raw edge features before the attention layers. The raw features
+# span very different ranges (log-distances about -18..9 with eps 1e-8, weight sums up to the
+# keypoint count); at TransformerConv's initial weights they would swamp the node features.
+LOG_DISTANCE_CENTER = -10.0
+LOG_DISTANCE_SCALE = 5.0
+WEIGHT_SUM_SCALE = 5.0
+
+
+def scale_edge_features(edge_attr: Tensor) -> Tensor:
+    """``(E, 5)`` raw cross-edge features -> the network's input features.
+
+    Log-distances (columns 0-2) become ``(x - LOG_DISTANCE_CENTER) / LOG_DISTANCE_SCALE``, the
+    weight sum (column 3) ``log(1 + w) / WEIGHT_SUM_SCALE``; the time difference is kept as is.
+    """
+    log_distances = (edge_attr[:, :3] - LOG_DISTANCE_CENTER) / LOG_DISTANCE_SCALE
+    weight_sum = torch.log1p(edge_attr[:, 3:4].clamp_min(0.0)) / WEIGHT_SUM_SCALE
+    return torch.cat([log_distances, weight_sum, edge_attr[:, 4:]], dim=1)
 
 
 def log_assignment_matrix(scores: Tensor, logits0: Tensor, logits1: Tensor) -> Tensor:
@@ -295,7 +312,8 @@ class DynamicGlue(Matcher):
                         time_difference)
                 x = self._update(x, self.self_layers[layer](x, self_edges), batch, num_pairs)
                 # cross_attr is None without edge features (edge_dim=None).
-                x = self._update(x, self.cross_layers[layer](x, cross_edges, cross_attr), batch,
+                edge_input = None if cross_attr is None else scale_edge_features(cross_attr)
+                x = self._update(x, self.cross_layers[layer](x, cross_edges, edge_input), batch,
                                  num_pairs)
         nodes0, nodes1 = x[:num_nodes0], x[num_nodes0:]
 
