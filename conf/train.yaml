@@ -2,7 +2,8 @@
 defaults:
   - _self_
   - data: points          # dataset: conf/data/<name>.yaml
-  - model: dynamicglue    # matcher: conf/model/<name>.yaml
+  - model: dynamicglue_cpu  # matcher: conf/model/<name>.yaml (dynamicglue = paper size)
+  - features: sift        # keypoints + descriptors of image datasets: conf/features/<name>.yaml
   - callbacks: default
   - logger: csv           # csv | tensorboard | wandb | many
   - trainer: default      # default | cpu | gpu | ddp

@@ -1,7 +1,7 @@
 _target_: lightning.pytorch.trainer.Trainer
 default_root_dir: ${paths.output_dir}
 min_epochs: 1
-max_epochs: 10                  # training length in epochs
+max_epochs: 3                   # training length in epochs (3 x 250 steps on points: ~10 min on 2 CPU cores)
 max_steps: -1                   # or a step budget (-1: none)
 accelerator: cpu                # cpu | gpu | auto
 devices: 1
