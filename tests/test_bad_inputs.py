@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import pickle
+from pathlib import Path
 
 import pytest
 import torch
@@ -382,3 +383,50 @@ def test_unknown_config_group_option_lists_the_valid_ones(group, valid):
                 compose(config_name="train", overrides=[f"{group}=nope"])
     finally:
         GlobalHydra.instance().clear()
+
+
+# Rows 9 and 10: a saved street sequence with a corrupt image or a truncated pose file ---------
+
+@pytest.fixture(scope="module")
+def saved_street_sequence(tmp_path_factory):
+    from dg_plugin.sim import StreetConfig, render_sequence, save_sequence
+
+    folder = tmp_path_factory.mktemp("street") / "seq"
+    save_sequence(render_sequence(StreetConfig(seed=3, num_frames=3, image_size=(160, 80),
+                                               focal_length=100.0)), folder)
+    return folder
+
+
+def _copy(folder, tmp_path):
+    import shutil
+
+    return Path(shutil.copytree(folder, tmp_path / "copy"))
+
+
+def test_row9_corrupt_or_truncated_image_names_the_file(saved_street_sequence, tmp_path):
+    from dg_plugin.sim import load_sequence
+
+    folder = _copy(saved_street_sequence, tmp_path)
+    image = folder / "left" / "000001.png"
+    image.write_bytes(image.read_bytes()[:40])  # truncated mid-header
+    seq = load_sequence(folder)
+    assert seq.frame(0).image_left.shape == (80, 160)  # other frames still load
+    with pytest.raises(OSError, match=r"left/000001\.png is corrupt or truncated"):
+        seq.frame(1)
+    image.unlink()
+    with pytest.raises(FileNotFoundError, match=r"left/000001\.png is missing"):
+        seq.frame(1)
+
+
+def test_row10_truncated_or_missing_pose_names_file_and_line(saved_street_sequence, tmp_path):
+    from dg_plugin.sim import load_sequence
+
+    folder = _copy(saved_street_sequence, tmp_path)
+    poses = folder / "poses.txt"
+    lines = poses.read_text().splitlines()
+    poses.write_text("\n".join(lines[:1] + [" ".join(lines[1].split()[:7])] + lines[2:]) + "\n")
+    with pytest.raises(ValueError, match=r"poses\.txt line 2: expected 12 numbers, got 7"):
+        load_sequence(folder)
+    poses.write_text("\n".join(lines[:2]) + "\n")  # the last frame's pose is missing
+    with pytest.raises(ValueError, match=r"3 timestamps in times\.txt and 2 poses.*frame 2"):
+        load_sequence(folder)

@@ -250,6 +250,23 @@ def _pose(numbers: list[float]) -> np.ndarray:
     return pose
 
 
+def _read_numbers(path: Path, per_line: int) -> list[list[float]]:
+    """Rows of ``per_line`` numbers; a short, long or non-numeric row names the file and line."""
+    rows = []
+    for line_number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            values = [float(v) for v in line.split()]
+        except ValueError:
+            raise ValueError(f"{path} line {line_number}: expected numbers, got {line!r}") from None
+        if len(values) != per_line:
+            raise ValueError(f"{path} line {line_number}: expected {per_line} numbers, got "
+                             f"{len(values)} (truncated file?)")
+        rows.append(values)
+    return rows
+
+
 def load_sequence(folder: str | Path) -> StreetSequence:
     """Read a folder written by :func:`save_sequence`; frames are read from disk on demand."""
     import cv2
@@ -263,21 +280,24 @@ def load_sequence(folder: str | Path) -> StreetSequence:
                                           tuple((tuple(b["center"]), tuple(b["half_size"]),
                                                  b["yaw"]) for b in item["boxes"]))
                  for item in json.loads((folder / "instances.json").read_text())}
-    times = [float(line) for line in (folder / "times.txt").read_text().split()]
-    poses = [_pose([float(v) for v in line.split()])
-             for line in (folder / "poses.txt").read_text().splitlines() if line]
+    times = [row[0] for row in _read_numbers(folder / "times.txt", 1)]
+    poses = [_pose(row) for row in _read_numbers(folder / "poses.txt", 12)]
+    if len(poses) != len(times) or len(times) != int(calib["num_frames"]):
+        raise ValueError(f"{folder}: {len(times)} timestamps in times.txt and {len(poses)} poses "
+                         f"in poses.txt for {calib['num_frames']} frames; a pose is missing at "
+                         f"frame {min(len(poses), len(times))}")
     instance_poses: list[dict[int, np.ndarray]] = [{} for _ in times]
-    for line in (folder / "instance_poses.txt").read_text().splitlines():
-        if line.strip():
-            parts = line.split()
-            instance_poses[int(parts[0])][int(parts[1])] = _pose([float(v) for v in parts[2:]])
+    for row in _read_numbers(folder / "instance_poses.txt", 14):
+        instance_poses[int(row[0])][int(row[1])] = _pose(row[2:])
     config = StreetConfig(**{k: tuple(v) if isinstance(v, list) else v
                              for k, v in calib["config"].items()}) if calib.get("config") else None
 
     def read_png(path: Path, flags: int) -> np.ndarray:
         image = cv2.imread(str(path), flags)
         if image is None:
-            raise FileNotFoundError(f"could not read {path}")
+            if not path.is_file():
+                raise FileNotFoundError(f"image file {path} is missing")
+            raise OSError(f"image file {path} is corrupt or truncated (OpenCV cannot decode it)")
         return image
 
     def frame_fn(index: int) -> Frame:
