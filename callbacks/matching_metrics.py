@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -12,6 +11,7 @@ import lightning.pytorch as pl
 import torch
 from lightning.pytorch.utilities import rank_zero_only
 
+from dg_plugin.io import write_atomic
 from dg_plugin.metrics import aggregate, batch_statistics, format_table
 
 
@@ -144,24 +144,6 @@ class MatchingMetrics(pl.Callback):
 
 
 def write_json_atomic(path: str, record: dict[str, Any]) -> None:
-    """Write ``record`` as JSON to ``path`` so that readers never see a partial file.
-
-    The text goes to a temporary file in the same directory, which then replaces ``path``.
-    """
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
+    """Write ``record`` as strict JSON to ``path`` so that readers never see a partial file."""
     # allow_nan=False: every aggregated metric is finite by construction, keep the file strict JSON.
-    text = json.dumps(record, indent=2, sort_keys=True, allow_nan=False)
-    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".metrics-", suffix=".json.tmp")
-    try:
-        # mkstemp makes the file private; metrics are meant to be read by others.
-        os.chmod(temporary, 0o644)
-        with os.fdopen(handle, "w") as file:
-            file.write(text + "\n")
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.remove(temporary)
-        raise
+    write_atomic(path, json.dumps(record, indent=2, sort_keys=True, allow_nan=False) + "\n")

@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
@@ -35,6 +34,7 @@ from typing import Any, Callable, Iterable, Mapping
 import numpy as np
 
 from dg_plugin.depth import SGBMDepth, warp_depth_left_to_right
+from dg_plugin.io import TEMP_SUFFIX, atomic_open
 from dg_plugin.labels.moving import MovingConfig, detect_moving_instances
 from dg_plugin.labels.pairs import Pair
 from dg_plugin.labels.projection import INTERPOLATIONS, exclude_keypoints, project_labels, \
@@ -263,23 +263,10 @@ def compute_pair_labels(seq: Any, pair: Pair, features_fn: FeaturesFn,
 
 # Writing --------------------------------------------------------------------------------------
 
-TEMP_SUFFIX = ".tmp"
-
-
 def save_npz_atomic(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None:
     """``np.savez`` into a temporary file next to ``path``, fsync, then ``os.replace``."""
-    path = Path(path)
-    fd, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, **arrays)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+    with atomic_open(path, "wb") as handle:
+        np.savez(handle, **arrays)
 
 
 class _Worker:

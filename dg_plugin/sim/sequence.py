@@ -23,14 +23,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
 
+from dg_plugin.io import write_atomic
 from dg_plugin.sim.render import box_poses, build_box_table, object_poses, render_view
 from dg_plugin.sim.scene import CLASSES, StreetConfig, generate_scene
 
@@ -177,19 +176,6 @@ def render_sequence(cfg: StreetConfig) -> StreetSequence:
 
 # Disk -----------------------------------------------------------------------------------------
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _png(image: np.ndarray) -> bytes:
     import cv2
 
@@ -224,23 +210,23 @@ def save_sequence(seq: StreetSequence, folder: str | Path) -> Path:
     times, poses, instance_poses = [], [], []
     for frame in seq:
         name = f"{frame.index:06d}"
-        _write_atomic(folder / "left" / f"{name}.png", _png(frame.image_left))
-        _write_atomic(folder / "right" / f"{name}.png", _png(frame.image_right))
-        _write_atomic(folder / "depth" / f"{name}.npy", _npy(frame.depth.astype(np.float32)))
-        _write_atomic(folder / "instance" / f"{name}.png", _png(frame.instance.astype(np.uint16)))
-        _write_atomic(folder / "semantic" / f"{name}.png", _png(frame.semantic.astype(np.uint8)))
+        write_atomic(folder / "left" / f"{name}.png", _png(frame.image_left))
+        write_atomic(folder / "right" / f"{name}.png", _png(frame.image_right))
+        write_atomic(folder / "depth" / f"{name}.npy", _npy(frame.depth.astype(np.float32)))
+        write_atomic(folder / "instance" / f"{name}.png", _png(frame.instance.astype(np.uint16)))
+        write_atomic(folder / "semantic" / f"{name}.png", _png(frame.semantic.astype(np.uint8)))
         times.append(f"{frame.timestamp:.17g}")
         poses.append(_row(frame.T_world_cam[:3]))
         instance_poses += [f"{frame.index} {i} {_row(T[:3])}"
                            for i, T in sorted(frame.instance_poses.items())]
-    _write_atomic(folder / "times.txt", ("\n".join(times) + "\n").encode())
-    _write_atomic(folder / "poses.txt", ("\n".join(poses) + "\n").encode())
-    _write_atomic(folder / "instance_poses.txt", ("\n".join(instance_poses) + "\n").encode())
-    _write_atomic(folder / "instances.json", json.dumps(
+    write_atomic(folder / "times.txt", ("\n".join(times) + "\n").encode())
+    write_atomic(folder / "poses.txt", ("\n".join(poses) + "\n").encode())
+    write_atomic(folder / "instance_poses.txt", ("\n".join(instance_poses) + "\n").encode())
+    write_atomic(folder / "instances.json", json.dumps(
         [{"id": info.id, "cls": info.cls, "is_moving": info.is_moving,
           "boxes": [{"center": c, "half_size": h, "yaw": y} for c, h, y in info.boxes]}
          for info in seq.instances.values()], indent=1).encode())
-    _write_atomic(folder / "calib.json", json.dumps(calib, indent=1).encode())
+    write_atomic(folder / "calib.json", json.dumps(calib, indent=1).encode())
     return folder
 
 
