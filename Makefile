@@ -2,7 +2,7 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed
 
-.PHONY: setup train test test-all clean
+.PHONY: setup train test test-all bench clean
 
 setup: $(STAMP)
 
@@ -19,6 +19,9 @@ test: setup
 
 test-all: setup
 	$(PY) -m pytest -q $(ARGS)
+
+bench: setup
+	$(PY) bench.py $(ARGS)
 
 clean:
 	rm -rf .venv logs .pytest_cache

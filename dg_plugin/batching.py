@@ -32,7 +32,7 @@ from typing import Any, Sequence
 import torch
 from torch import Tensor
 
-PER_KEYPOINT_KEYS = ("keypoints", "descriptors", "gt_matches", "moving", "scores")
+PER_KEYPOINT_KEYS = ("keypoints", "descriptors", "gt_matches", "moving", "scores", "moving_gt")
 PER_PAIR_TENSOR_KEYS = ("image_size", "t", "K")
 PAIR_KEYS = ("T_0to1", "T_1to0")
 

@@ -61,7 +61,7 @@ def descriptor_similarity(descriptors0: Tensor, descriptors1: Tensor) -> Tensor:
 
 
 def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, ptr1: Tensor,
-                     k: int) -> tuple[Tensor, Tensor]:
+                     k: int, similarities: list[Tensor] | None = None) -> tuple[Tensor, Tensor]:
     """Link every keypoint to the ``k`` most similar descriptors of the other image of its pair.
 
     Similarity is :func:`descriptor_similarity` (cosine), per pair.
@@ -71,6 +71,8 @@ def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, p
         descriptors1: ``(M_total, D)`` of image 1.
         ptr0: ``(B+1,)`` offsets of image 0; ``ptr1`` the same for image 1.
         k: sources per target, capped at the other image's keypoint count.
+        similarities: when a list is given, each pair's ``(N_b, M_b)`` similarity is appended
+            to it (so a caller reuses the one matrix product instead of computing it again).
 
     Returns:
         ``edges_0to1 (2, E01)``: row 0 indexes ``descriptors0`` (source), row 1 ``descriptors1``
@@ -82,8 +84,12 @@ def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, p
     for pair0, pair1 in zip(pair_slices(ptr0), pair_slices(ptr1)):
         n, m = pair0.stop - pair0.start, pair1.stop - pair1.start
         if n == 0 or m == 0:
+            if similarities is not None:
+                similarities.append(descriptors0.new_empty(n, m))
             continue
         similarity = descriptor_similarity(descriptors0[pair0], descriptors1[pair1])  # (n, m)
+        if similarities is not None:
+            similarities.append(similarity)
         k_from1 = min(k, m)
         sources1 = similarity.topk(k_from1, dim=1).indices  # (n, k): image-1 sources of each i
         targets0 = torch.arange(n, device=device).repeat_interleave(k_from1)

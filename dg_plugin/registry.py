@@ -26,6 +26,7 @@ _MATCHERS: dict[str, Any] = {
 }
 _DATAMODULES: dict[str, Any] = {
     "points": "datamodules.points:PointsDataModule",
+    "street": "datamodules.street:StreetDataModule",
 }
 _entry_points_loaded = False
 

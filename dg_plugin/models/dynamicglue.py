@@ -35,9 +35,10 @@ from torch_geometric.nn import PairNorm, TransformerConv
 from dg_plugin.batching import ensure_batched, pair_slices
 from dg_plugin.geometry import (cross_edge_features, normalize_keypoints,
                                 weighted_fundamental)
-from dg_plugin.graph import (cross_topk_edges, descriptor_similarity, mutual_nearest_matches,
+from dg_plugin.graph import (cross_topk_edges, mutual_nearest_matches,
                              self_knn_edges, to_node_edges)
 from dg_plugin.losses import nll_loss
+from dg_plugin.models import sparse_attention
 from dg_plugin.models.base import Matcher, check_pair_inputs
 
 EDGE_DIM = 5
@@ -157,16 +158,25 @@ class DynamicGlue(Matcher):
         epipolar_eps: added to the squared epipolar distance before the log.
         fallback_distance: squared epipolar distance assumed for a pair without ``F``.
         max_distance: upper clamp of the squared epipolar distance (normalised units).
+        fast_path: how the attention layers run. ``"pyg"``: PyG's ``TransformerConv`` (the
+            reference). ``"fast"``: :mod:`dg_plugin.models.sparse_attention` (the same function
+            and weights as dense ``(N, k)`` neighbour tables), an error when a graph is not
+            regular. ``"auto"``: the fast path where every node has the same number of
+            incoming edges of a type, PyG otherwise.
     """
 
     trainable = True
+    FAST_PATHS = ("auto", "pyg", "fast")
 
     def __init__(self, *, descriptor_dim: int = 256, input_dim: int | None = None,
                  n_layers: int = 9, num_heads: int = 4, k_self: int = 10, k_cross: int = 10,
                  filter_threshold: float = 0.1, edge_features: bool = True, use_time: bool = True,
                  pair_norm: bool = True, iterative: bool = False, epipolar_eps: float = 1e-8,
-                 fallback_distance: float = 1e2, max_distance: float = 1e4) -> None:
+                 fallback_distance: float = 1e2, max_distance: float = 1e4,
+                 fast_path: str = "auto") -> None:
         super().__init__()
+        if fast_path not in self.FAST_PATHS:
+            raise ValueError(f"fast_path must be one of {self.FAST_PATHS}, got {fast_path!r}")
         if descriptor_dim % num_heads != 0:
             raise ValueError(f"descriptor_dim {descriptor_dim} is not a multiple of "
                              f"num_heads {num_heads}")
@@ -182,6 +192,7 @@ class DynamicGlue(Matcher):
         self.epipolar_eps = epipolar_eps
         self.fallback_distance = fallback_distance
         self.max_distance = max_distance
+        self.fast_path = fast_path
 
         self.input_projection = (nn.Identity() if self.input_dim == descriptor_dim
                                  else nn.Linear(self.input_dim, descriptor_dim))
@@ -239,7 +250,9 @@ class DynamicGlue(Matcher):
         similarity and for the lightweight mutual-nearest-neighbour matching.
         """
         num_nodes0 = features0.shape[0]
-        edges_0to1, edges_1to0 = cross_topk_edges(features0, features1, ptr0, ptr1, self.k_cross)
+        similarities: list[Tensor] = []
+        edges_0to1, edges_1to0 = cross_topk_edges(features0, features1, ptr0, ptr1, self.k_cross,
+                                                  similarities)
         edge_index = torch.cat([to_node_edges(edges_0to1, 0, num_nodes0),
                                 to_node_edges(edges_1to0, num_nodes0, 0)], 1)
         if not self.edge_features:
@@ -252,8 +265,7 @@ class DynamicGlue(Matcher):
                 [[pair0.start], [pair1.start]], device=edges_0to1.device)
             local_1to0 = edges_1to0[:, in_pair_1to0] - torch.tensor(
                 [[pair1.start], [pair0.start]], device=edges_1to0.device)
-            similarity = descriptor_similarity(features0[pair0], features1[pair1])
-            index0, index1, weights = mutual_nearest_matches(similarity)
+            index0, index1, weights = mutual_nearest_matches(similarities[b])
             fundamental = weighted_fundamental(points0[b][index0], points1[b][index1], weights)
             weight_sum = weights.sum() if fundamental is not None else 0.0
             pair_0to1, pair_1to0 = cross_edge_features(
@@ -270,8 +282,31 @@ class DynamicGlue(Matcher):
 
     def _update(self, x: Tensor, message: Tensor, batch: Tensor, num_pairs: int) -> Tensor:
         if self.norm is not None:
-            message = self.norm(message, batch, batch_size=num_pairs)
+            # Fast path, one pair: PairNorm's batch-free branch is the same without scatter.
+            one_pair = num_pairs == 1 and self.fast_path != "pyg"
+            message = (self.norm(message) if one_pair
+                       else self.norm(message, batch, batch_size=num_pairs))
         return x + message
+
+    def _neighbour_table(self, edge_index: Tensor, num_nodes: int,
+                         kind: str) -> sparse_attention.NeighbourTable | None:
+        """The fast path's table of ``edge_index``, or None where PyG runs the layer."""
+        if self.fast_path == "pyg":
+            return None
+        table = sparse_attention.neighbour_table(edge_index, num_nodes)
+        if table is None and self.fast_path == "fast":
+            raise ValueError(f"fast_path='fast' needs a regular {kind} graph (every keypoint "
+                             f"with the same number of {kind} edges); a pair with fewer "
+                             f"keypoints than k is not. Use fast_path='auto'")
+        return table
+
+    @staticmethod
+    def _attend(conv: TransformerConv, x: Tensor, edge_index: Tensor,
+                table: sparse_attention.NeighbourTable | None,
+                edge_attr: Tensor | None = None) -> Tensor:
+        if table is not None and sparse_attention.supports(conv, edge_attr):
+            return sparse_attention.transformer_conv(conv, x, table, edge_attr)
+        return conv(x, edge_index, edge_attr)
 
     def match(self, data: dict[str, Any]) -> dict[str, Any]:
         """Match a batch (see :mod:`dg_plugin.batching`); the outputs of the class docstring."""
@@ -305,16 +340,23 @@ class DynamicGlue(Matcher):
 
         x = torch.cat([self.input_projection(descriptors0), self.input_projection(descriptors1)])
         if x.shape[0] > 0:
+            num_nodes = x.shape[0]
+            self_table = self._neighbour_table(self_edges, num_nodes, "self")
+            cross_table = self._neighbour_table(cross_edges, num_nodes, "cross")
+            # cross_attr is None without edge features (edge_dim=None).
+            edge_input = None if cross_attr is None else scale_edge_features(cross_attr)
             for layer in range(self.n_layers):
                 if self.iterative and layer > 0:
                     cross_edges, cross_attr = self._cross_graph(
                         x[:num_nodes0], x[num_nodes0:], points0, points1, ptr0, ptr1,
                         time_difference)
-                x = self._update(x, self.self_layers[layer](x, self_edges), batch, num_pairs)
-                # cross_attr is None without edge features (edge_dim=None).
-                edge_input = None if cross_attr is None else scale_edge_features(cross_attr)
-                x = self._update(x, self.cross_layers[layer](x, cross_edges, edge_input), batch,
-                                 num_pairs)
+                    cross_table = self._neighbour_table(cross_edges, num_nodes, "cross")
+                    edge_input = None if cross_attr is None else scale_edge_features(cross_attr)
+                message = self._attend(self.self_layers[layer], x, self_edges, self_table)
+                x = self._update(x, message, batch, num_pairs)
+                message = self._attend(self.cross_layers[layer], x, cross_edges, cross_table,
+                                       edge_input)
+                x = self._update(x, message, batch, num_pairs)
         nodes0, nodes1 = x[:num_nodes0], x[num_nodes0:]
 
         outputs: dict[str, list[Tensor]] = {key: [] for key in (

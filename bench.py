@@ -1,0 +1,525 @@
+"""Inference (and training-step) timings of the zoo's matchers, end to end from keypoints and
+descriptors to matches.
+
+    python bench.py                                   # everything, into logs/bench/<timestamp>
+    python bench.py --sizes 512 1024 --repeats 3 --matchers dynamicglue kornia_lightglue
+    python bench.py --allocator both                  # also rerun with glibc keeping freed memory
+
+Method: one process, a fixed thread count (``torch.set_num_threads``), matchers interleaved per
+size, ``--warmup`` untimed calls, then ``--repeats`` timed calls per matcher (median, p10, p90).
+Weights are random (untrained): the timings are those of the published sizes, not of trained
+models; for kornia's adaptive LightGlue random weights make early stopping and pruning
+meaningless (its confidences are arbitrary), so that row is only indicative.
+
+Inputs: ``dg_plugin.synthetic`` pairs (``data=points`` scenes; street frames are not available),
+``num_points`` set to reach N keypoints per image, then the first N kept (the keypoints are
+shuffled) or random extra keypoints added; D = 256, SuperPoint-like unit descriptors.
+
+Peak memory: the resident set size above the one before the call, sampled every millisecond by a
+thread (``psutil``) during one extra, untimed call, after ``malloc_trim(0)`` has returned the
+allocator's cached free memory (else reused pages hide the growth); on CUDA
+``torch.cuda.max_memory_allocated``.
+
+Outputs in ``--out``: ``bench.csv`` (``model, variant, device, threads, num_keypoints, median_ms,
+p10_ms, p90_ms, peak_mem_mb, allocator``), ``bench.md`` (tables, the ratio column is kornia
+LightGlue full depth's median over the row's median at the same N and device: > 1 is faster),
+``bench.png`` (log-log time against keypoints).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import csv
+import datetime
+import math
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import psutil
+import torch
+
+from dg_plugin.batching import collate_pairs
+from dg_plugin.synthetic import SceneConfig, generate_pair
+
+DESCRIPTOR_DIM = 256
+# glibc: keep freed memory in the heap instead of returning it to the OS after every large free.
+# 32 MiB is the largest mmap threshold glibc accepts on 64-bit (larger values are ignored).
+TUNED_ALLOCATOR_ENV = {"MALLOC_MMAP_THRESHOLD_": str(32 * 1024 * 1024),
+                       "MALLOC_TRIM_THRESHOLD_": str(8 * 1024 ** 3)}
+MATCHERS = ("dynamicglue", "lightglue", "kornia_lightglue", "superglue", "mnn")
+VARIANTS = {"dynamicglue": ("fast", "pyg"), "lightglue": ("full",),
+            "kornia_lightglue": ("full", "adaptive"), "superglue": ("default",),
+            "mnn": ("default",)}
+TRAIN_MATCHERS = (("dynamicglue", "fast"), ("dynamicglue", "pyg"), ("lightglue", "full"))
+COLUMNS = ("model", "variant", "device", "threads", "num_keypoints", "median_ms", "p10_ms",
+           "p90_ms", "peak_mem_mb", "allocator")
+
+
+# Inputs -------------------------------------------------------------------------------------
+
+def _resize_side(pair: dict[str, Any], side: str, n: int, rng: np.random.Generator) -> None:
+    """Keep the first ``n`` keypoints of one image or pad with random ones (unmatchable)."""
+    other = "1" if side == "0" else "0"
+    count = pair[f"keypoints{side}"].shape[0]
+    if count >= n:
+        for key in ("keypoints", "descriptors", "gt_matches", "moving"):
+            pair[f"{key}{side}"] = pair[f"{key}{side}"][:n]
+        # Matches into the dropped keypoints of this side become non-matchable.
+        gt_other = pair[f"gt_matches{other}"]
+        pair[f"gt_matches{other}"] = torch.where(gt_other >= n, torch.full_like(gt_other, -1),
+                                                 gt_other)
+        return
+    extra = n - count
+    size = pair[f"image_size{side}"].numpy()
+    keypoints = torch.from_numpy(rng.uniform(0, size - 1e-3, (extra, 2))).float()
+    descriptors = torch.nn.functional.normalize(
+        torch.from_numpy(rng.standard_normal((extra, DESCRIPTOR_DIM))).float(), dim=1)
+    pair[f"keypoints{side}"] = torch.cat([pair[f"keypoints{side}"], keypoints])
+    pair[f"descriptors{side}"] = torch.cat([pair[f"descriptors{side}"], descriptors])
+    pair[f"gt_matches{side}"] = torch.cat([pair[f"gt_matches{side}"],
+                                           torch.full((extra,), -1, dtype=torch.long)])
+    pair[f"moving{side}"] = torch.cat([pair[f"moving{side}"], torch.zeros(extra, dtype=bool)])
+
+
+def make_pair(n: int, index: int = 0) -> dict[str, Any]:
+    """A temporal synthetic pair with exactly ``n`` keypoints per image (module docstring)."""
+    # About 0.8 keypoints per 3D point are seen per image (plus 20 % extras) in these scenes.
+    cfg = SceneConfig(num_points=int(n * 1.3), num_points_jitter=0.0, stereo_fraction=0.0,
+                      descriptor_dim=DESCRIPTOR_DIM)
+    pair = generate_pair(0, "test", index, cfg)
+    pair.pop("name")
+    rng = np.random.default_rng(index)
+    for side in "01":
+        _resize_side(pair, side, n, rng)
+    return pair
+
+
+def to_device(data: Any, device: str) -> Any:
+    if isinstance(data, torch.Tensor):
+        return data.to(device)
+    if isinstance(data, dict):
+        return {key: to_device(value, device) for key, value in data.items()}
+    return data
+
+
+# Matchers -----------------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def _no_network():
+    """kornia's LightGlue(features=None) must not download anything."""
+    import kornia.core.download
+
+    def refuse(*args: Any, **kwargs: Any) -> None:
+        raise RuntimeError("bench.py: kornia LightGlue tried to reach the network")
+
+    connect, load = socket.socket.connect, kornia.core.download.load_state_dict_from_url
+    socket.socket.connect, kornia.core.download.load_state_dict_from_url = refuse, refuse
+    try:
+        yield
+    finally:
+        socket.socket.connect, kornia.core.download.load_state_dict_from_url = connect, load
+
+
+def build_matcher(model: str, variant: str) -> tuple[torch.nn.Module, Callable[[dict], Any]]:
+    """The matcher at its published default size and a function ``pair -> output``."""
+    torch.manual_seed(0)
+    if model == "dynamicglue":
+        from dg_plugin.models.dynamicglue import DynamicGlue
+        matcher = DynamicGlue(fast_path=variant)
+        return matcher, matcher
+    if model == "lightglue":
+        from dg_plugin.models.lightglue import LightGlue
+        matcher = LightGlue(depth_confidence=-1.0, width_confidence=-1.0)
+        return matcher, matcher
+    if model == "kornia_lightglue":
+        from kornia.feature import LightGlue as KorniaLightGlue
+        adaptive = {"full": dict(depth_confidence=-1.0, width_confidence=-1.0),
+                    "adaptive": {}}[variant]
+        with _no_network():
+            matcher = KorniaLightGlue(features=None, **adaptive)
+
+        def run(pair: dict[str, Any]) -> Any:
+            return matcher({f"image{side}": {
+                "keypoints": pair[f"keypoints{side}"][None],
+                "descriptors": pair[f"descriptors{side}"][None],
+                "image_size": pair[f"image_size{side}"][None]} for side in "01"})
+        return matcher, run
+    if model == "superglue":
+        from dg_plugin.models.superglue import SuperGlue
+        matcher = SuperGlue()
+        return matcher, matcher
+    if model == "mnn":
+        from dg_plugin.models.mnn import MutualNearestNeighbor
+        matcher = MutualNearestNeighbor()
+        return matcher, matcher
+    raise ValueError(f"unknown matcher {model!r}; choose from {MATCHERS}")
+
+
+# Measurement --------------------------------------------------------------------------------
+
+def _synchronize(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _release_free_memory() -> None:
+    """Give glibc's cached free memory back to the OS, so the next call's growth shows in RSS."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
+def peak_memory_mb(call: Callable[[], Any], device: str) -> float:
+    """Peak memory of one call above the memory before it (module docstring)."""
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        before = torch.cuda.memory_allocated()
+        call()
+        torch.cuda.synchronize()
+        return (torch.cuda.max_memory_allocated() - before) / 2 ** 20
+    process = psutil.Process()
+    _release_free_memory()
+    before = process.memory_info().rss
+    peak = [before]
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.is_set():
+            peak[0] = max(peak[0], process.memory_info().rss)
+            time.sleep(0.001)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    try:
+        call()
+    finally:
+        done.set()
+        sampler.join()
+    return (max(peak[0], process.memory_info().rss) - before) / 2 ** 20
+
+
+def summarize(times_s: list[float]) -> dict[str, float]:
+    values = np.asarray(times_s) * 1e3
+    return {"median_ms": float(np.median(values)), "p10_ms": float(np.percentile(values, 10)),
+            "p90_ms": float(np.percentile(values, 90))}
+
+
+def _autocast(device: str, precision: str):
+    if precision == "bf16":
+        return torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def bench_inference(args: argparse.Namespace, device: str, precision: str,
+                    allocator: str) -> list[dict[str, Any]]:
+    """Median / p10 / p90 / peak memory of every (matcher, variant) at every size."""
+    entries = [(model, variant) for model in args.matchers for variant in VARIANTS[model]
+               if f"{model}:{variant}" not in args.skip]
+    built = {}
+    for model, variant in entries:
+        matcher, run = build_matcher(model, variant)
+        built[model, variant] = (matcher.to(device).eval(), run)
+    rows = []
+    for n in args.sizes:
+        pair = to_device(make_pair(n), device)
+        calls = {}
+        for entry, (matcher, run) in built.items():
+            def call(run=run) -> Any:
+                with torch.inference_mode(), _autocast(device, precision):
+                    out = run(pair)
+                _synchronize(device)
+                return out
+            calls[entry] = call
+        for _ in range(args.warmup):
+            for call in calls.values():
+                call()
+        times: dict[tuple[str, str], list[float]] = {entry: [] for entry in calls}
+        for _ in range(args.repeats):  # interleaved: every matcher once per round
+            for entry, call in calls.items():
+                start = time.perf_counter()
+                call()
+                times[entry].append(time.perf_counter() - start)
+        for entry, call in calls.items():
+            row = {"model": entry[0], "variant": entry[1] + ("+bf16" if precision == "bf16"
+                                                             else ""),
+                   "device": device, "threads": torch.get_num_threads(), "num_keypoints": n,
+                   **summarize(times[entry]), "peak_mem_mb": peak_memory_mb(call, device),
+                   "allocator": allocator}
+            rows.append(row)
+            print(f"{row['model']:>17s} {row['variant']:>10s} {device:>5s} N={n:5d} "
+                  f"{row['median_ms']:9.1f} ms  [{row['p10_ms']:.1f}, {row['p90_ms']:.1f}]  "
+                  f"{row['peak_mem_mb']:8.1f} MB", flush=True)
+    return rows
+
+
+def bench_training(args: argparse.Namespace, device: str, allocator: str
+                   ) -> list[dict[str, Any]]:
+    """Forward + loss + backward of a batch of ``--train-batch`` pairs."""
+    rows = []
+    matchers = [(m, v) for m, v in TRAIN_MATCHERS
+                if m in args.matchers and f"{m}:{v}" not in args.skip]
+    built = {}
+    for model, variant in matchers:
+        matcher, _ = build_matcher(model, variant)
+        built[model, variant] = matcher.to(device).train()
+    for n in args.train_sizes:
+        batch = to_device(collate_pairs([make_pair(n, index) for index in
+                                         range(args.train_batch)]), device)
+        calls = {}
+        for entry, matcher in built.items():
+            def step(matcher=matcher) -> None:
+                matcher.zero_grad(set_to_none=True)
+                loss = matcher.loss(matcher(batch), batch)[0]
+                loss.backward()
+                _synchronize(device)
+            calls[entry] = step
+        for _ in range(args.warmup):
+            for step in calls.values():
+                step()
+        times: dict[tuple[str, str], list[float]] = {entry: [] for entry in calls}
+        for _ in range(args.repeats):
+            for entry, step in calls.items():
+                start = time.perf_counter()
+                step()
+                times[entry].append(time.perf_counter() - start)
+        for entry, step in calls.items():
+            row = {"model": entry[0], "variant": entry[1], "device": device,
+                   "threads": torch.get_num_threads(), "num_keypoints": n,
+                   "batch": args.train_batch, **summarize(times[entry]),
+                   "peak_mem_mb": peak_memory_mb(step, device), "allocator": allocator}
+            rows.append(row)
+            print(f"train {row['model']:>11s} {row['variant']:>5s} {device:>5s} N={n:5d} "
+                  f"B={args.train_batch} {row['median_ms']:9.1f} ms", flush=True)
+    return rows
+
+
+# Reports ------------------------------------------------------------------------------------
+
+def _markdown_table(rows: list[dict[str, Any]], with_ratio: bool) -> list[str]:
+    header = ["model", "variant", "N", "median ms", "p10 ms", "p90 ms", "peak MB"]
+    if with_ratio:
+        header.append("x kornia LG full")
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    reference = {(r["device"], r["num_keypoints"]): r["median_ms"] for r in rows
+                 if r["model"] == "kornia_lightglue" and r["variant"].startswith("full")
+                 and not r["variant"].endswith("bf16")}
+    for row in sorted(rows, key=lambda r: (r["num_keypoints"], r["median_ms"])):
+        cells = [row["model"], row["variant"], str(row["num_keypoints"]),
+                 f"{row['median_ms']:.1f}", f"{row['p10_ms']:.1f}", f"{row['p90_ms']:.1f}",
+                 f"{row['peak_mem_mb']:.0f}"]
+        if with_ratio:
+            ref = reference.get((row["device"], row["num_keypoints"]))
+            cells.append(f"{ref / row['median_ms']:.2f}" if ref else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def write_markdown(path: Path, rows: list[dict], train_rows: list[dict],
+                   args: argparse.Namespace) -> None:
+    lines = [f"# Matcher benchmark ({datetime.datetime.now():%Y-%m-%d %H:%M})", "",
+             f"torch {torch.__version__}, {args.threads} threads, {os.cpu_count()} CPUs visible, "
+             f"median of {args.repeats} interleaved repeats after {args.warmup} warm-up(s). "
+             "Random (untrained) weights at the published sizes (9 layers, d=256, 4 heads; "
+             "SuperGlue 100 Sinkhorn iterations); kornia's adaptive LightGlue with random "
+             "weights stops and prunes arbitrarily, so its row means little. Inputs: "
+             "dg_plugin.synthetic temporal pairs cut or padded to N keypoints per image, D=256. "
+             "Peak MB: RSS above the pre-call RSS after malloc_trim (psutil, 1 ms sampling), CUDA: "
+             "max_memory_allocated. 'x kornia LG full': kornia full-depth median / row median "
+             "(> 1 is faster).", ""]
+    for (device, allocator) in sorted({(r["device"], r["allocator"]) for r in rows}):
+        lines += [f"## Inference, {device}, {allocator} allocator", ""]
+        lines += _markdown_table([r for r in rows if r["device"] == device
+                                  and r["allocator"] == allocator], with_ratio=True)
+        lines.append("")
+    for (device, allocator) in sorted({(r["device"], r["allocator"]) for r in train_rows}):
+        lines += [f"## Training step (forward + loss + backward, batch of "
+                  f"{args.train_batch} pairs), {device}, {allocator} allocator", ""]
+        lines += _markdown_table([r for r in train_rows if r["device"] == device
+                                  and r["allocator"] == allocator], with_ratio=False)
+        lines.append("")
+    path.write_text("\n".join(lines))
+
+
+def _series(rows: list[dict]) -> dict[str, list[tuple[int, float]]]:
+    series: dict[str, list[tuple[int, float]]] = {}
+    for row in rows:
+        label = f"{row['model']} {row['variant']} ({row['device']}, {row['allocator']})"
+        series.setdefault(label, []).append((row["num_keypoints"], row["median_ms"]))
+    return {label: sorted(points) for label, points in series.items()}
+
+
+def write_plot(path: Path, rows: list[dict]) -> None:
+    """Log-log median time against keypoints; matplotlib when installed, else OpenCV drawing."""
+    series = _series(rows)
+    if not series:
+        return
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        _write_plot_cv2(path, series)
+        return
+    figure, axis = plt.subplots(figsize=(8, 5.5))
+    for label, points in series.items():
+        axis.plot(*zip(*points), marker="o", label=label)
+    axis.set_xscale("log", base=2)
+    axis.set_yscale("log")
+    axis.set_xlabel("keypoints per image")
+    axis.set_ylabel("median forward time (ms)")
+    axis.grid(True, which="both", alpha=0.3)
+    axis.legend(fontsize=7)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+
+
+def _write_plot_cv2(path: Path, series: dict[str, list[tuple[int, float]]]) -> None:
+    import cv2
+    width, height, left, right, top, bottom = 1100, 700, 90, 380, 30, 60
+    image = np.full((height, width, 3), 255, np.uint8)
+    xs = [math.log2(x) for points in series.values() for x, _ in points]
+    ys = [math.log10(max(y, 1e-3)) for points in series.values() for _, y in points]
+    x_low, x_high = min(xs) - 0.2, max(xs) + 0.2
+    y_low, y_high = math.floor(min(ys)), math.ceil(max(ys))
+
+    def to_pixel(x: float, y: float) -> tuple[int, int]:
+        u = left + (math.log2(x) - x_low) / max(x_high - x_low, 1e-9) * (width - left - right)
+        v = (height - bottom - (math.log10(max(y, 1e-3)) - y_low) / max(y_high - y_low, 1e-9)
+             * (height - top - bottom))
+        return int(round(u)), int(round(v))
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for decade in range(y_low, y_high + 1):
+        _, v = to_pixel(2 ** x_low, 10 ** decade)
+        cv2.line(image, (left, v), (width - right, v), (220, 220, 220), 1)
+        cv2.putText(image, f"1e{decade} ms", (5, v + 5), font, 0.45, (0, 0, 0), 1)
+    for x in sorted({x for points in series.values() for x, _ in points}):
+        u, _ = to_pixel(x, 10 ** y_low)
+        cv2.line(image, (u, top), (u, height - bottom), (220, 220, 220), 1)
+        cv2.putText(image, str(x), (u - 15, height - bottom + 20), font, 0.45, (0, 0, 0), 1)
+    cv2.putText(image, "keypoints per image (log2)", (left + 200, height - 15), font, 0.55,
+                (0, 0, 0), 1)
+    colours = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+               (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+    for index, (label, points) in enumerate(series.items()):
+        colour = colours[index % len(colours)][::-1]  # RGB -> BGR
+        pixels = [to_pixel(x, y) for x, y in points]
+        for a, b in zip(pixels, pixels[1:]):
+            cv2.line(image, a, b, colour, 2, cv2.LINE_AA)
+        for p in pixels:
+            cv2.circle(image, p, 4, colour, -1, cv2.LINE_AA)
+        y_text = top + 20 + 22 * index
+        cv2.line(image, (width - right + 15, y_text - 4), (width - right + 40, y_text - 4),
+                 colour, 3)
+        cv2.putText(image, label, (width - right + 45, y_text), font, 0.42, (0, 0, 0), 1)
+    cv2.imwrite(str(path), image)
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.3f}" if isinstance(v, float) else v)
+                             for k, v in row.items()})
+
+
+def read_csv(path: Path) -> list[dict]:
+    rows = []
+    with path.open() as handle:
+        for row in csv.DictReader(handle):
+            for key in ("threads", "num_keypoints"):
+                row[key] = int(row[key])
+            for key in ("median_ms", "p10_ms", "p90_ms", "peak_mem_mb"):
+                row[key] = float(row[key])
+            rows.append(row)
+    return rows
+
+
+# Entry point --------------------------------------------------------------------------------
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[512, 1024, 2048, 4096],
+                        help="keypoints per image (N = M)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls per matcher")
+    parser.add_argument("--warmup", type=int, default=1, help="untimed calls per matcher")
+    parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
+    parser.add_argument("--matchers", nargs="+", default=list(MATCHERS), choices=MATCHERS)
+    parser.add_argument("--skip", nargs="*", default=[],
+                        help="model:variant entries to leave out, e.g. superglue:default")
+    parser.add_argument("--train-sizes", type=int, nargs="*", default=[512, 1024],
+                        help="keypoints per image of the training-step table; none to skip")
+    parser.add_argument("--train-batch", type=int, default=2, help="pairs per training batch")
+    parser.add_argument("--allocator", choices=("default", "tuned", "both"), default="default",
+                        help="tuned: rerun with glibc's mmap / trim thresholds raised")
+    parser.add_argument("--no-cuda", action="store_true", help="skip CUDA even when present")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folder, default logs/bench/<timestamp>")
+    return parser.parse_args(argv)
+
+
+def _tuned_env_active() -> bool:
+    return all(os.environ.get(key) == value for key, value in TUNED_ALLOCATOR_ENV.items())
+
+
+def bench(args: argparse.Namespace) -> tuple[list[dict], list[dict]]:
+    """Run the benchmark in this process (its allocator is whatever the environment set)."""
+    torch.set_num_threads(args.threads)
+    allocator = "tuned" if _tuned_env_active() else "default"
+    rows, train_rows = [], []
+    runs = [("cpu", "fp32")]
+    if torch.cuda.is_available() and not args.no_cuda:
+        runs += [("cuda", "fp32"), ("cuda", "bf16")]
+    for device, precision in runs:
+        rows += bench_inference(args, device, precision, allocator)
+    for device in ["cpu"] + (["cuda"] if len(runs) > 1 else []):
+        if args.train_sizes:
+            train_rows += bench_training(args, device, allocator)
+    return rows, train_rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    args = parse_args(argv)
+    out = args.out or Path("logs/bench") / datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    train_rows: list[dict] = []
+    if args.allocator == "tuned" and not _tuned_env_active():
+        # glibc reads the MALLOC_* variables at start-up only: re-run in a fresh process.
+        env = {**os.environ, **TUNED_ALLOCATOR_ENV}
+        subprocess.run([sys.executable, __file__, *argv, "--out", str(out)], env=env,
+                       check=True)
+        return
+    if args.allocator in ("default", "both") or _tuned_env_active():
+        rows, train_rows = bench(args)
+    if args.allocator == "both":
+        tuned_out = out / "tuned"
+        child = [a for a in argv if a != "both"]
+        child_args = [*child[:child.index("--allocator")], "--allocator", "tuned",
+                      *child[child.index("--allocator") + 1:]] if "--allocator" in child else child
+        subprocess.run([sys.executable, __file__, *child_args, "--out", str(tuned_out)],
+                       env={**os.environ, **TUNED_ALLOCATOR_ENV}, check=True)
+        rows += read_csv(tuned_out / "bench.csv")
+        if (tuned_out / "train.csv").exists():
+            train_rows += read_csv(tuned_out / "train.csv")
+    write_csv(out / "bench.csv", rows)
+    write_csv(out / "train.csv", train_rows)
+    write_markdown(out / "bench.md", rows, train_rows, args)
+    write_plot(out / "bench.png", rows)
+    print(f"wrote {out}/bench.csv, train.csv, bench.md, bench.png", flush=True)
+
+
+if __name__ == "__main__":
+    main()

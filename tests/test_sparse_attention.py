@@ -1,0 +1,128 @@
+"""The dense-neighbour fast path computes PyG's TransformerConv, and DynamicGlue's output."""
+
+import pytest
+import torch
+from torch_geometric.nn import TransformerConv
+
+from dg_plugin.batching import collate_pairs
+from dg_plugin.models.dynamicglue import DynamicGlue
+from dg_plugin.models.sparse_attention import neighbour_table, supports, transformer_conv
+from dg_plugin.synthetic import SceneConfig, generate_pair
+
+DIM, HEADS, EDGE_DIM = 32, 4, 5
+
+
+def regular_graph(num_nodes, k, seed=0, shuffle=True):
+    """``edge_index (2, N k)``: every node receives from ``k`` random other nodes."""
+    generator = torch.Generator().manual_seed(seed)
+    sources = torch.randint(0, num_nodes, (num_nodes, k), generator=generator)
+    targets = torch.arange(num_nodes).repeat_interleave(k)
+    edge_index = torch.stack([sources.reshape(-1), targets])
+    if shuffle:
+        edge_index = edge_index[:, torch.randperm(edge_index.shape[1], generator=generator)]
+    return edge_index
+
+
+@pytest.mark.parametrize("edge_dim", [None, EDGE_DIM])
+@pytest.mark.parametrize("shuffle", [False, True])
+def test_fast_conv_matches_pyg_outputs_and_gradients(edge_dim, shuffle):
+    torch.manual_seed(0)
+    conv = TransformerConv(DIM, DIM // HEADS, heads=HEADS, edge_dim=edge_dim)
+    num_nodes, k = 57, 6
+    edge_index = regular_graph(num_nodes, k, shuffle=shuffle)
+    x = torch.randn(num_nodes, DIM, requires_grad=True)
+    edge_attr = (None if edge_dim is None
+                 else torch.randn(edge_index.shape[1], edge_dim, requires_grad=True))
+    table = neighbour_table(edge_index, num_nodes)
+    assert table is not None and table.sources.shape == (num_nodes, k)
+    assert supports(conv, edge_attr)
+
+    inputs = [x] + ([] if edge_attr is None else [edge_attr]) + list(conv.parameters())
+    expected = conv(x, edge_index, edge_attr)
+    upstream = torch.randn_like(expected)
+    expected_grads = torch.autograd.grad(expected, inputs, upstream, allow_unused=True)
+    out = transformer_conv(conv, x, table, edge_attr)
+    grads = torch.autograd.grad(out, inputs, upstream, allow_unused=True)
+    torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
+    for grad, expected_grad in zip(grads, expected_grads):
+        # lin_key's bias has no effect on the softmax: its PyG gradient is ~0 and ours None.
+        if grad is None:
+            assert expected_grad.abs().max() < 1e-5
+        else:
+            torch.testing.assert_close(grad, expected_grad, atol=1e-4, rtol=0)
+
+    with torch.no_grad():  # the chunked inference path, chunks smaller than the graph
+        chunked = transformer_conv(conv, x, table, edge_attr, chunk_size=10)
+    torch.testing.assert_close(chunked, expected.detach(), atol=1e-5, rtol=0)
+
+
+def test_irregular_graph_has_no_table():
+    edge_index = regular_graph(10, 3)
+    assert neighbour_table(edge_index[:, 1:], 10) is None  # one node receives 2
+    assert neighbour_table(edge_index, 11) is None  # node 10 receives nothing
+    assert neighbour_table(torch.empty(2, 0, dtype=torch.long), 5) is None
+
+
+def test_unsupported_conv_is_reported():
+    assert not supports(TransformerConv(DIM, 8, heads=4, beta=True))
+    assert not supports(TransformerConv(DIM, 8, heads=4, concat=False))
+    assert not supports(TransformerConv(DIM, 8, heads=4, edge_dim=EDGE_DIM), edge_attr=None)
+
+
+def points_pair(index, num_points=60):
+    cfg = SceneConfig(num_points=num_points, descriptor_dim=DIM)
+    return generate_pair(0, "test", index, cfg)
+
+
+SMALL = dict(descriptor_dim=DIM, n_layers=2, num_heads=HEADS, k_self=4, k_cross=4)
+
+
+def models(**kwargs):
+    torch.manual_seed(0)
+    reference = DynamicGlue(fast_path="pyg", **SMALL, **kwargs)
+    fast = DynamicGlue(fast_path="fast", **SMALL, **kwargs)
+    fast.load_state_dict(reference.state_dict())  # interchangeable state dicts
+    assert reference.state_dict().keys() == fast.state_dict().keys()
+    return reference, fast
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"iterative": True}, {"edge_features": False}])
+def test_dynamicglue_fast_path_gives_pyg_log_assignment(kwargs):
+    reference, fast = models(**kwargs)
+    for data in (points_pair(1), collate_pairs([points_pair(2), points_pair(3, 90)])):
+        expected = reference(data)
+        pred = fast(data)
+        for ours, theirs in zip(pred["log_assignment"], expected["log_assignment"]):
+            torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=0)
+        assert torch.equal(pred["matches0"], expected["matches0"])
+        loss_grads = []
+        for model, out in ((reference, expected), (fast, pred)):
+            loss = model.loss(out, data)[0]
+            loss_grads.append(torch.autograd.grad(loss, list(model.parameters()),
+                                                  allow_unused=True))
+        for grad, expected_grad in zip(loss_grads[1], loss_grads[0]):
+            if grad is not None:
+                torch.testing.assert_close(grad, expected_grad, atol=1e-4, rtol=0)
+
+
+def test_tiny_pair_falls_back_to_pyg_or_fails_when_forced():
+    reference, fast = models()
+    # Two pairs with k_self = 4 capped at 2 for the 3-keypoint pair: the graph is not regular.
+    tiny = points_pair(4)
+    for side in "01":
+        tiny[f"keypoints{side}"] = tiny[f"keypoints{side}"][:3]
+        tiny[f"descriptors{side}"] = tiny[f"descriptors{side}"][:3]
+    data = collate_pairs([{key: value for key, value in pair.items()
+                           if not key.startswith(("gt_matches", "moving"))}
+                          for pair in (points_pair(5), tiny)])
+    with pytest.raises(ValueError, match="regular"):
+        fast(data)
+    auto = DynamicGlue(fast_path="auto", **SMALL)
+    auto.load_state_dict(reference.state_dict())
+    torch.testing.assert_close(auto(data)["log_assignment"][0],
+                               reference(data)["log_assignment"][0], atol=1e-5, rtol=0)
+
+
+def test_unknown_fast_path_is_rejected():
+    with pytest.raises(ValueError, match="fast_path"):
+        DynamicGlue(fast_path="cuda", **SMALL)

@@ -1,0 +1,161 @@
+"""data=street: rendering + labelling into a cache, reuse, batches, feature cache, bad files."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import datamodules.street as street
+from datamodules.street import CachedFeatures, StreetDataModule, read_pair
+from dg_plugin.labels import load_pair_arrays
+from make_labels import REPORT_KEYS, make_labels
+
+TINY = dict(num_train_sequences=1, num_val_sequences=1, num_test_sequences=1, num_frames=6,
+            image_size=(320, 160), stride=2, max_dt=1.0, stereo_fraction=0.25,
+            features={"name": "sift", "max_keypoints": 256, "root_sift": True})
+TINY_OVERRIDES = ["data=street", "data.num_train_sequences=1", "data.num_val_sequences=1",
+                  "data.num_test_sequences=1", "data.num_frames=6", "data.image_size=[320,160]",
+                  "data.stride=2", "data.max_dt=1.0", "data.stereo_fraction=0.25",
+                  "features.max_keypoints=256"]
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("street_cache")
+
+
+@pytest.fixture(scope="module")
+def prepared(cache_dir: Path) -> StreetDataModule:
+    datamodule = StreetDataModule(cache_dir=str(cache_dir), **TINY)
+    datamodule.setup()
+    return datamodule
+
+
+def _files(folder: Path) -> dict[str, int]:
+    return {str(p): p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
+
+
+def _refuse(*args, **kwargs):
+    raise AssertionError("the cache should have made this call unnecessary")
+
+
+def test_second_datamodule_reuses_the_cache_without_work(prepared, cache_dir, monkeypatch):
+    before = _files(cache_dir)
+    assert any("/sequences/" in p and p.endswith("calib.json") for p in before)
+    monkeypatch.setattr(street, "render_sequence", _refuse)
+    monkeypatch.setattr(street, "make_pair_labels", _refuse)
+    monkeypatch.setattr(street, "temporal_pairs", _refuse)
+    monkeypatch.setattr(street, "extract", _refuse)
+    again = StreetDataModule(cache_dir=str(cache_dir), **TINY)
+    again.setup()
+    assert _files(cache_dir) == before
+    assert again.data_train.paths == prepared.data_train.paths
+    assert len(again.data_val) == len(prepared.data_val) > 0
+
+
+def test_splits_use_disjoint_scene_seeds(prepared):
+    seeds = {split: {prepared.street_config(split, i).seed for i in range(3)}
+             for split in street.SPLITS}
+    assert not (seeds["train"] & seeds["val"] or seeds["train"] & seeds["test"]
+                or seeds["val"] & seeds["test"])
+    names = [item.name for item in prepared.sequences()]
+    assert len(set(names)) == 3
+
+
+def test_pairs_mix_temporal_and_stereo_as_configured(prepared):
+    for item in prepared.sequences():
+        kinds = [p.kind for p in item.pairs]
+        temporal, stereo = kinds.count("temporal"), kinds.count("stereo")
+        assert temporal > 0
+        assert stereo == min(6, round(0.25 / 0.75 * temporal))
+        assert all(p.index1 - p.index0 in (2, 4) for p in item.pairs if p.kind == "temporal")
+
+
+def test_batches_are_consistent_and_evaluation_moving_comes_from_truth(prepared):
+    checked_moving = 0
+    for loader, split in ((prepared.val_dataloader(), "val"),
+                          (prepared.test_dataloader(), "test"),
+                          (prepared.train_dataloader(), "train")):
+        for batch in loader:
+            assert batch["descriptors0"].shape[1] == 128
+            for b, path in enumerate(batch["path"]):
+                s0 = slice(int(batch["ptr0"][b]), int(batch["ptr0"][b + 1]))
+                s1 = slice(int(batch["ptr1"][b]), int(batch["ptr1"][b + 1]))
+                gt0, gt1 = batch["gt_matches0"][s0], batch["gt_matches1"][s1]
+                matched = (gt0 >= 0).nonzero().flatten()
+                assert (gt1[gt0[matched]] == matched).all()
+                assert ((gt1 >= 0).sum() == len(matched))
+                arrays = load_pair_arrays(path)
+                seq_dir = Path(batch["image_path0"][b]).parents[1]
+                info = json.loads((seq_dir / "instances.json").read_text())
+                truly_moving = [item["id"] for item in info if item["is_moving"]]
+                truth0 = np.isin(arrays["instance0"], truly_moving) & \
+                    (batch["pair_kind"][b] == "temporal")
+                assert np.array_equal(batch["moving_gt0"][s0].numpy(), truth0)
+                expected = truth0 if split != "train" else arrays["moving0"]
+                assert np.array_equal(batch["moving0"][s0].numpy(), expected)
+                checked_moving += int(truth0.sum())
+    assert checked_moving > 0, "the tiny scenes should show some moving keypoints"
+
+
+def test_feature_cache_is_keyed_by_the_features_config(prepared, cache_dir, tmp_path,
+                                                       monkeypatch):
+    image = prepared.sequences()[0].sequence.frame(0).image_left
+    small = CachedFeatures({"name": "sift", "max_keypoints": 50}, tmp_path)
+    large = CachedFeatures({"name": "sift", "max_keypoints": 100}, tmp_path)
+    assert small.key != large.key
+    first, second = small(image), large(image)
+    assert len(first["keypoints"]) == 50 and len(second["keypoints"]) == 100
+    assert small.path(image).is_file() and large.path(image).is_file()
+    assert small.path(image).parent != large.path(image).parent
+    monkeypatch.setattr(street, "extract", _refuse)
+    again = CachedFeatures({"max_keypoints": 50, "name": "sift"}, tmp_path)(image)
+    np.testing.assert_array_equal(again["descriptors"], first["descriptors"])
+    other = StreetDataModule(cache_dir=str(cache_dir), **{**TINY, "features": {
+        "name": "sift", "max_keypoints": 50}})
+    assert other._folders("train", 0)[2] != prepared._folders("train", 0)[2]
+
+
+def test_corrupt_or_missing_label_file_error_names_the_file(prepared, tmp_path):
+    source = prepared.data_val.paths[0]
+    corrupt = tmp_path / source.name
+    shutil.copy(source, corrupt)
+    corrupt.write_bytes(corrupt.read_bytes()[:200])
+    with pytest.raises(ValueError, match=str(corrupt)):
+        street.StreetPairs([corrupt], moving="gt")[0]
+    missing = tmp_path / "temporal_000000_000099.npz"
+    with pytest.raises(FileNotFoundError, match=str(missing)):
+        read_pair(missing, moving="gt")
+
+
+def test_corrupt_image_or_depth_error_names_the_file(prepared, tmp_path):
+    sequence_dir = prepared.sequences()[0].sequence.folder
+    copy = tmp_path / "seq"
+    shutil.copytree(sequence_dir, copy)
+    (copy / "left" / "000003.png").write_bytes(b"not a png")
+    with pytest.raises(OSError, match=str(copy / "left" / "000003.png")):
+        street.CachedSequence(copy, "copy").frame(3)
+    depth = copy / "depth" / "000002.npy"
+    depth.write_bytes(depth.read_bytes()[:100])
+    with pytest.raises(ValueError, match=str(depth)):
+        street.CachedSequence(copy, "copy").frame(2)
+
+
+def test_make_labels_writes_the_quality_report(prepared, cache_dir, compose_cfg):
+    cfg = compose_cfg(TINY_OVERRIDES + [f"paths.cache_dir={cache_dir}"])
+    report = make_labels(cfg)
+    path = Path(report["report_path"])
+    assert path == prepared.report_path and path.is_file()
+    written = json.loads(path.read_text())
+    assert set(REPORT_KEYS) <= set(written)
+    assert written["num_pairs"] == sum(len(item.pairs) for item in prepared.sequences())
+    assert set(written["quality"]) == {"gt", "sgbm"}
+    for quality in written["quality"].values():
+        assert quality["num_pairs"] == written["num_pairs"]
+        assert {"temporal", "stereo"} == set(quality["by_kind"])
+    # With exact depth the labels only differ from the reference by its stricter occlusion test.
+    assert written["quality"]["gt"]["match_precision"] > 0.95
