@@ -45,11 +45,10 @@ def test_fast_conv_matches_pyg_outputs_and_gradients(edge_dim, shuffle):
     grads = torch.autograd.grad(out, inputs, upstream, allow_unused=True)
     torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
     for grad, expected_grad in zip(grads, expected_grads):
-        # lin_key's bias has no effect on the softmax: its PyG gradient is ~0 and ours None.
-        if grad is None:
-            assert expected_grad.abs().max() < 1e-5
-        else:
-            torch.testing.assert_close(grad, expected_grad, atol=1e-4, rtol=0)
+        # Every parameter gets a gradient (DDP needs that); lin_key's bias cancels in the
+        # softmax, so ours is exactly zero and PyG's zero up to rounding.
+        assert grad is not None
+        torch.testing.assert_close(grad, expected_grad, atol=1e-4, rtol=0)
 
     with torch.no_grad():  # the chunked inference path, chunks smaller than the graph
         chunked = transformer_conv(conv, x, table, edge_attr, chunk_size=10)

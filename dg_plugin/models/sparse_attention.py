@@ -154,4 +154,9 @@ def transformer_conv(conv: TransformerConv, x: Tensor, table: NeighbourTable,
         out = out + conv.lin_value.bias.view(heads, channels)
     if edge_aggregated is not None:
         out = out + torch.einsum("nhe,hce->nhc", edge_aggregated, edge_weight)
-    return out.reshape(num_nodes, heads * channels) + conv.lin_skip(x)
+    out = out.reshape(num_nodes, heads * channels) + conv.lin_skip(x)
+    if torch.is_grad_enabled() and conv.lin_key.bias is not None:
+        # b_k cancels in the softmax, so its gradient is exactly zero; keeping it in the graph
+        # gives it that zero instead of None, which DDP's reducer needs (no unused parameters).
+        out = out + 0.0 * conv.lin_key.bias.sum()
+    return out
