@@ -8,11 +8,9 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-import torch
-from lightning import LightningDataModule
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import Dataset
 
-from dg_plugin.batching import collate_pairs
+from datamodules.base import EpochSeededSampler, PairDataModule  # noqa: F401 (re-export)
 from dg_plugin.synthetic import SceneConfig, generate_pair
 
 
@@ -52,36 +50,7 @@ class PointsDataset(Dataset):
         return pair
 
 
-class EpochSeededSampler(Sampler[int]):
-    """A random permutation of ``range(length)`` that depends only on ``(seed, epoch)``.
-
-    Lightning calls :meth:`set_epoch` before every training epoch (as it does for a
-    ``DistributedSampler``), so a run resumed from a checkpoint of epoch ``e`` draws the same
-    order for epoch ``e + 1`` as an uninterrupted run; a generator seeded once per DataLoader
-    would restart at the order of the first epoch instead.
-
-    Args:
-        length: number of samples.
-        seed: base seed of the shuffle.
-    """
-
-    def __init__(self, length: int, seed: int = 0) -> None:
-        self.length = length
-        self.seed = seed
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
-    def __iter__(self):
-        generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-        return iter(torch.randperm(self.length, generator=generator).tolist())
-
-    def __len__(self) -> int:
-        return self.length
-
-
-class PointsDataModule(LightningDataModule):
+class PointsDataModule(PairDataModule):
     """Synthetic dynamic-scene pairs with variable keypoint counts, batched by collate_pairs.
 
     Args:
@@ -139,22 +108,3 @@ class PointsDataModule(LightningDataModule):
             self.data_val = self._dataset("val", self.hparams.num_val)
         if stage in (None, "test") and self.data_test is None:
             self.data_test = self._dataset("test", self.hparams.num_test)
-
-    def _loader(self, dataset: PointsDataset | None, shuffle: bool) -> DataLoader:
-        if dataset is None:
-            raise RuntimeError("call setup() with the right stage before asking for a dataloader")
-        # Under DDP Lightning swaps the sampler for a DistributedSampler (also set_epoch-seeded).
-        sampler = EpochSeededSampler(len(dataset), self.hparams.seed) if shuffle else None
-        return DataLoader(dataset, batch_size=self.hparams.batch_size, sampler=sampler,
-                          num_workers=self.hparams.num_workers,
-                          collate_fn=collate_pairs, pin_memory=self.hparams.pin_memory,
-                          persistent_workers=self.hparams.num_workers > 0)
-
-    def train_dataloader(self) -> DataLoader:
-        return self._loader(self.data_train, shuffle=True)
-
-    def val_dataloader(self) -> DataLoader:
-        return self._loader(self.data_val, shuffle=False)
-
-    def test_dataloader(self) -> DataLoader:
-        return self._loader(self.data_test, shuffle=False)

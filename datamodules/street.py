@@ -31,11 +31,9 @@ from pathlib import Path
 from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
-from lightning import LightningDataModule
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import Dataset
 
-from datamodules.points import EpochSeededSampler
-from dg_plugin.batching import collate_pairs
+from datamodules.base import PairDataModule
 from dg_plugin.depth import make_depth_source
 from dg_plugin.features import extract, to_gray_uint8
 from dg_plugin.io import write_atomic
@@ -216,7 +214,7 @@ class StreetPairs(Dataset):
 
 # Datamodule -----------------------------------------------------------------------------------
 
-class StreetDataModule(LightningDataModule):
+class StreetDataModule(PairDataModule):
     """Rendered street sequences, labelled once into a cache, batched by collate_pairs.
 
     Args:
@@ -386,22 +384,3 @@ class StreetDataModule(LightningDataModule):
             self.data_val = self._dataset("val")
         if stage in (None, "test") and self.data_test is None:
             self.data_test = self._dataset("test")
-
-    def _loader(self, dataset: StreetPairs | None, shuffle: bool) -> DataLoader:
-        if dataset is None:
-            raise RuntimeError("call setup() with the right stage before asking for a dataloader")
-        # The same resumable, epoch-seeded shuffle as data=points.
-        sampler = EpochSeededSampler(len(dataset), self.hparams.seed) if shuffle else None
-        return DataLoader(dataset, batch_size=self.hparams.batch_size, sampler=sampler,
-                          num_workers=self.hparams.num_workers, collate_fn=collate_pairs,
-                          pin_memory=self.hparams.pin_memory,
-                          persistent_workers=self.hparams.num_workers > 0)
-
-    def train_dataloader(self) -> DataLoader:
-        return self._loader(self.data_train, shuffle=True)
-
-    def val_dataloader(self) -> DataLoader:
-        return self._loader(self.data_val, shuffle=False)
-
-    def test_dataloader(self) -> DataLoader:
-        return self._loader(self.data_test, shuffle=False)

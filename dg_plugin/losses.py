@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from dg_plugin.batching import pair_slices
+from dg_plugin.batching import ensure_batched, pair_slices
 
 
 def _check_labels(labels: Tensor, size: int, name: str) -> None:
@@ -102,3 +102,13 @@ def deep_supervision_nll_loss(layer_log_assignments: list[list[Tensor]], gt_matc
     out["loss/total"] = mean.detach()
     out["loss/last_layer"] = logs[-1]["loss/total"]
     return mean, out
+
+
+def batch_nll_loss(log_assignment: list[Tensor], data: dict) -> tuple[Tensor, dict[str, Tensor]]:
+    """:func:`nll_loss` with the labels and offsets of a batch (or single pair) ``data``."""
+    data = ensure_batched(data)
+    for key in ("gt_matches0", "gt_matches1"):
+        if key not in data:
+            raise ValueError(f"{key} is needed for the loss but missing from the batch")
+    return nll_loss(log_assignment, data["gt_matches0"], data["gt_matches1"], data["ptr0"],
+                    data["ptr1"])

@@ -32,12 +32,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch_geometric.nn import PairNorm, TransformerConv
 
-from dg_plugin.batching import ensure_batched, pair_slices
+from dg_plugin.batching import pair_slices
 from dg_plugin.geometry import (cross_edge_features, normalize_keypoints,
                                 weighted_fundamental)
 from dg_plugin.graph import (cross_topk_edges, mutual_nearest_matches,
                              self_knn_edges, to_node_edges)
-from dg_plugin.losses import nll_loss
+from dg_plugin.losses import batch_nll_loss
 from dg_plugin.models import sparse_attention
 from dg_plugin.models.base import Matcher, check_pair_inputs
 
@@ -378,9 +378,4 @@ class DynamicGlue(Matcher):
 
     def loss(self, pred: dict[str, Any], data: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
         """:func:`dg_plugin.losses.nll_loss` of ``pred["log_assignment"]`` and ``gt_matches0/1``."""
-        data = ensure_batched(data)
-        for key in ("gt_matches0", "gt_matches1"):
-            if key not in data:
-                raise ValueError(f"{key} is needed for the loss but missing from the batch")
-        return nll_loss(pred["log_assignment"], data["gt_matches0"], data["gt_matches1"],
-                        data["ptr0"], data["ptr1"])
+        return batch_nll_loss(pred["log_assignment"], data)

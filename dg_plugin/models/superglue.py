@@ -34,8 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dg_plugin.batching import ensure_batched, pair_slices
-from dg_plugin.losses import nll_loss
+from dg_plugin.batching import pair_slices
+from dg_plugin.losses import batch_nll_loss
 from dg_plugin.models.base import Matcher, check_pair_inputs
 from dg_plugin.models.dynamicglue import mutual_matches
 
@@ -229,9 +229,4 @@ class SuperGlue(Matcher):
     def loss(self, pred: dict[str, Any], data: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
         """:func:`dg_plugin.losses.nll_loss` of the Sinkhorn ``log_assignment``: ground-truth
         matches and, for non-matchable keypoints, their dustbin entries."""
-        data = ensure_batched(data)
-        for key in ("gt_matches0", "gt_matches1"):
-            if key not in data:
-                raise ValueError(f"{key} is needed for the loss but missing from the batch")
-        return nll_loss(pred["log_assignment"], data["gt_matches0"], data["gt_matches1"],
-                        data["ptr0"], data["ptr1"])
+        return batch_nll_loss(pred["log_assignment"], data)
