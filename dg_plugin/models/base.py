@@ -81,6 +81,18 @@ def check_pair_inputs(data: dict[str, Any], descriptor_dim: int | None = None,
         raise ValueError(f"descriptors0 has dim {dim0} but descriptors1 has dim {dim1}")
 
 
+def check_heads(descriptor_dim: int, num_heads: int) -> None:
+    """Multi-head attention splits ``descriptor_dim`` evenly over ``num_heads``."""
+    if descriptor_dim % num_heads != 0:
+        raise ValueError(f"descriptor_dim {descriptor_dim} is not a multiple of "
+                         f"num_heads {num_heads}")
+
+
+def input_projection(input_dim: int, descriptor_dim: int) -> nn.Module:
+    """A learned linear map from the data's descriptor size to the model width, if they differ."""
+    return nn.Identity() if input_dim == descriptor_dim else nn.Linear(input_dim, descriptor_dim)
+
+
 class Matcher(nn.Module):
     """Base class of the zoo's matchers.
 

@@ -39,7 +39,7 @@ from dg_plugin.graph import (cross_topk_edges, mutual_nearest_matches,
                              self_knn_edges, to_node_edges)
 from dg_plugin.losses import batch_nll_loss
 from dg_plugin.models import sparse_attention
-from dg_plugin.models.base import Matcher, check_pair_inputs
+from dg_plugin.models.base import Matcher, check_heads, check_pair_inputs, input_projection
 
 EDGE_DIM = 5
 # Fixed affine scaling of the raw edge features before the attention layers. The raw features
@@ -177,9 +177,7 @@ class DynamicGlue(Matcher):
         super().__init__()
         if fast_path not in self.FAST_PATHS:
             raise ValueError(f"fast_path must be one of {self.FAST_PATHS}, got {fast_path!r}")
-        if descriptor_dim % num_heads != 0:
-            raise ValueError(f"descriptor_dim {descriptor_dim} is not a multiple of "
-                             f"num_heads {num_heads}")
+        check_heads(descriptor_dim, num_heads)
         self.descriptor_dim = descriptor_dim
         self.input_dim = descriptor_dim if input_dim is None else input_dim
         self.n_layers = n_layers
@@ -194,8 +192,7 @@ class DynamicGlue(Matcher):
         self.max_distance = max_distance
         self.fast_path = fast_path
 
-        self.input_projection = (nn.Identity() if self.input_dim == descriptor_dim
-                                 else nn.Linear(self.input_dim, descriptor_dim))
+        self.input_projection = input_projection(self.input_dim, descriptor_dim)
         head_dim = descriptor_dim // num_heads
         self.self_layers = nn.ModuleList(
             TransformerConv(descriptor_dim, head_dim, heads=num_heads, concat=True)

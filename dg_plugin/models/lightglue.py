@@ -40,7 +40,7 @@ from torch import Tensor, nn
 
 from dg_plugin.batching import ensure_batched, pair_slices
 from dg_plugin.losses import deep_supervision_nll_loss, nll_loss
-from dg_plugin.models.base import Matcher, check_pair_inputs
+from dg_plugin.models.base import Matcher, check_heads, check_pair_inputs, input_projection
 from dg_plugin.models.dynamicglue import AssignmentHead, mutual_matches
 
 
@@ -186,9 +186,7 @@ class LightGlue(Matcher):
                  n_layers: int = 9, num_heads: int = 4, filter_threshold: float = 0.1,
                  depth_confidence: float = 0.95, width_confidence: float = 0.99) -> None:
         super().__init__()
-        if descriptor_dim % num_heads != 0:
-            raise ValueError(f"descriptor_dim {descriptor_dim} is not a multiple of "
-                             f"num_heads {num_heads}")
+        check_heads(descriptor_dim, num_heads)
         self.descriptor_dim = descriptor_dim
         self.input_dim = descriptor_dim if input_dim is None else input_dim
         self.n_layers = n_layers
@@ -197,8 +195,7 @@ class LightGlue(Matcher):
         self.depth_confidence = depth_confidence
         self.width_confidence = width_confidence
 
-        self.input_projection = (nn.Identity() if self.input_dim == descriptor_dim
-                                 else nn.Linear(self.input_dim, descriptor_dim))
+        self.input_projection = input_projection(self.input_dim, descriptor_dim)
         self.positional_encoding = RotaryEncoding(2, descriptor_dim // num_heads)
         self.layers = nn.ModuleList(TransformerLayer(descriptor_dim, num_heads)
                                     for _ in range(n_layers))

@@ -36,7 +36,7 @@ from torch import Tensor, nn
 
 from dg_plugin.batching import pair_slices
 from dg_plugin.losses import batch_nll_loss
-from dg_plugin.models.base import Matcher, check_pair_inputs
+from dg_plugin.models.base import Matcher, check_heads, check_pair_inputs, input_projection
 from dg_plugin.models.dynamicglue import mutual_matches
 
 
@@ -146,9 +146,7 @@ class SuperGlue(Matcher):
                  num_heads: int = 4, sinkhorn_iterations: int = 100,
                  match_threshold: float = 0.2) -> None:
         super().__init__()
-        if descriptor_dim % num_heads != 0:
-            raise ValueError(f"descriptor_dim {descriptor_dim} is not a multiple of "
-                             f"num_heads {num_heads}")
+        check_heads(descriptor_dim, num_heads)
         unknown = sorted(set(gnn_layers) - {"self", "cross"})
         if unknown:
             raise ValueError(f"gnn_layers may hold only 'self' and 'cross', got {unknown}")
@@ -158,8 +156,7 @@ class SuperGlue(Matcher):
         self.sinkhorn_iterations = sinkhorn_iterations
         self.match_threshold = match_threshold
 
-        self.input_projection = (nn.Identity() if self.input_dim == descriptor_dim
-                                 else nn.Linear(self.input_dim, descriptor_dim))
+        self.input_projection = input_projection(self.input_dim, descriptor_dim)
         self.keypoint_encoder = mlp([3, *keypoint_encoder, descriptor_dim])
         self.layers = nn.ModuleList(AttentionalPropagation(descriptor_dim, num_heads)
                                     for _ in self.gnn_layers)
