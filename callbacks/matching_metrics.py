@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
 from collections.abc import Mapping
@@ -26,9 +28,15 @@ class MatchingMetrics(pl.Callback):
     ``stage`` ``val`` or ``test``; the last aggregate of a stage stays in ``self.metrics[stage]``.
     The sanity check is aggregated (so that a broken batch fails early) but not logged.
 
+    When a step also returns ``matcher_seconds`` (the matcher's forward time on the batch, as
+    :class:`dg_plugin.lit_module.MatcherModule` does), ``{stage}/ms_per_pair`` is logged too: the
+    summed time over the split divided by its pairs, in milliseconds.
+
     After testing, global rank 0 prints :func:`dg_plugin.metrics.format_table` and, when
-    ``output_dir`` is set, writes ``{output_dir}/metrics.json`` atomically: the ``test/...`` metrics
-    plus ``model`` and ``data``.
+    ``output_dir`` is set, writes atomically ``{output_dir}/metrics.json`` (the ``test/...`` metrics
+    plus ``model`` and ``data``) and ``{output_dir}/test_pairs.csv`` (one row per test pair, in
+    loader order: its name and every value of :func:`dg_plugin.metrics.pair_statistics`, pose
+    errors in degrees with ``inf`` for a failed estimate), which the comparison plots read.
 
     Args:
         ransac_px: RANSAC threshold in pixels for the relative-pose estimate.
@@ -52,7 +60,9 @@ class MatchingMetrics(pl.Callback):
         self.model_name = model_name
         self.data_name = data_name
         self.metrics: dict[str, dict[str, float]] = {}
+        self.pairs: dict[str, list[dict[str, Any]]] = {}
         self._stats: dict[str, list[dict[str, Any]]] = {"val": [], "test": []}
+        self._seconds: dict[str, list[float]] = {"val": [], "test": []}
 
     # -- collecting ------------------------------------------------------------------------------
 
@@ -63,13 +73,19 @@ class MatchingMetrics(pl.Callback):
                 f"optionally 'batch'), got {type(outputs).__name__}"
             )
         pair_batch = outputs.get("batch", batch)
-        self._stats[stage].extend(batch_statistics(outputs["pred"], pair_batch, self.ransac_px))
+        stats = batch_statistics(outputs["pred"], pair_batch, self.ransac_px)
+        names = pair_names(pair_batch, len(stats))
+        for name, pair in zip(names, stats):
+            pair["pair"] = name
+        self._stats[stage].extend(stats)
+        if outputs.get("matcher_seconds") is not None:
+            self._seconds[stage].append(float(outputs["matcher_seconds"]))
 
     def on_validation_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self._stats["val"] = []
+        self._stats["val"], self._seconds["val"] = [], []
 
     def on_test_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self._stats["test"] = []
+        self._stats["test"], self._seconds["test"] = [], []
 
     def on_validation_batch_end(
         self,
@@ -95,8 +111,7 @@ class MatchingMetrics(pl.Callback):
 
     # -- reporting -------------------------------------------------------------------------------
 
-    def _gathered_stats(self, trainer: pl.Trainer, stage: str) -> list[dict[str, Any]]:
-        local = self._stats[stage]
+    def _gathered(self, trainer: pl.Trainer, local: list[Any]) -> list[Any]:
         if (
             trainer.world_size > 1
             and torch.distributed.is_available()
@@ -104,15 +119,20 @@ class MatchingMetrics(pl.Callback):
         ):
             gathered: list[Any] = [None] * torch.distributed.get_world_size()
             torch.distributed.all_gather_object(gathered, local)
-            return [pair for rank_stats in gathered for pair in rank_stats]
+            return [item for rank_items in gathered for item in rank_items]
         return list(local)
 
     def _aggregate_and_log(
         self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str
     ) -> dict[str, float]:
-        metrics = aggregate(self._gathered_stats(trainer, stage))
+        stats = self._gathered(trainer, self._stats[stage])
+        metrics = aggregate(stats)
+        seconds = self._gathered(trainer, self._seconds[stage])
+        if seconds and stats:
+            metrics["ms_per_pair"] = 1000.0 * sum(seconds) / len(stats)
         self.metrics[stage] = metrics
-        self._stats[stage] = []
+        self.pairs[stage] = stats
+        self._stats[stage], self._seconds[stage] = [], []
         if not trainer.sanity_checking:
             # Every rank holds the gathered numbers already, so no further reduction is needed.
             pl_module.log_dict(
@@ -141,6 +161,34 @@ class MatchingMetrics(pl.Callback):
         record: dict[str, Any] = {"model": model, "data": data}
         record.update({f"test/{key}": float(value) for key, value in metrics.items()})
         write_json_atomic(os.path.join(self.output_dir, "metrics.json"), record)
+        write_pairs_csv(os.path.join(self.output_dir, "test_pairs.csv"), self.pairs["test"])
+
+
+def pair_names(batch: Mapping[str, Any], num_pairs: int) -> list[str]:
+    """A readable name per pair of a batch: its ``name`` or label ``path``, else ``""``."""
+    for key in ("name", "path"):
+        values = batch.get(key)
+        if isinstance(values, (list, tuple)) and len(values) == num_pairs:
+            return [str(v) for v in values]
+    return [""] * num_pairs
+
+
+PAIR_COLUMNS = ("pair", "pose_error", "rotation_error", "translation_error", "rotation_only",
+                "num_keypoints0", "num_keypoints1", "num_matches", "num_correct",
+                "num_moving_matches", "num_moving0", "num_moving1", "num_matched_moving0",
+                "num_matched_moving1")
+"""Columns of ``test_pairs.csv``, in order."""
+
+
+def write_pairs_csv(path: str, pairs: list[dict[str, Any]]) -> None:
+    """Per-pair statistics as CSV (``inf`` / ``nan`` spelled so that ``float()`` reads them)."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=PAIR_COLUMNS, extrasaction="ignore",
+                            lineterminator="\n")
+    writer.writeheader()
+    for pair in pairs:
+        writer.writerow({key: pair.get(key, "") for key in PAIR_COLUMNS})
+    write_atomic(path, buffer.getvalue())
 
 
 def write_json_atomic(path: str, record: dict[str, Any]) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any, Callable
 
 import torch
@@ -34,7 +35,9 @@ class MatcherModule(LightningModule):
         scheduler: an optional partial LR-scheduler constructor taking the optimizer.
         scheduler_interval: ``"epoch"`` or ``"step"``, how often the scheduler steps.
 
-    ``validation_step`` and ``test_step`` return ``{"pred", "batch"}`` for the metric callbacks.
+    ``validation_step`` and ``test_step`` return ``{"pred", "batch", "matcher_seconds"}`` for the
+    metric callbacks; ``matcher_seconds`` is the wall-clock time of the matcher's forward pass on
+    the batch (features and loss excluded; CUDA is synchronised around it).
     A training batch whose loss is not finite is skipped and counted in ``train/skipped_batches``.
     """
 
@@ -72,14 +75,25 @@ class MatcherModule(LightningModule):
             self.log(f"train/{name}", value, batch_size=batch_size)
         return loss
 
-    def _eval_step(self, batch: dict[str, Any], stage: str) -> dict[str, Any]:
+    def _timed_forward(self, batch: dict[str, Any]) -> tuple[dict[str, Any], float]:
+        """The matcher's output and its wall-clock time in seconds (device work included)."""
+        synchronize = self.device.type == "cuda" and torch.cuda.is_available()
+        if synchronize:
+            torch.cuda.synchronize(self.device)
+        start = time.perf_counter()
         pred = self.matcher(batch)
+        if synchronize:
+            torch.cuda.synchronize(self.device)
+        return pred, time.perf_counter() - start
+
+    def _eval_step(self, batch: dict[str, Any], stage: str) -> dict[str, Any]:
+        pred, seconds = self._timed_forward(batch)
         if self.trainable:
             loss, _ = self.matcher.loss(pred, batch)
             if torch.isfinite(loss):
                 self.log(f"{stage}/loss", loss, prog_bar=stage == "val",
                          batch_size=int(batch["num_pairs"]), sync_dist=True)
-        return {"pred": pred, "batch": batch}
+        return {"pred": pred, "batch": batch, "matcher_seconds": seconds}
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
         return self._eval_step(batch, "val")

@@ -423,35 +423,40 @@ def aggregate(stats: Sequence[dict[str, Any]]) -> dict[str, float]:
     }
 
 
-_TABLE_COLUMNS = (
-    ("AUC@5", "auc@5", True),
-    ("AUC@10", "auc@10", True),
-    ("AUC@20", "auc@20", True),
-    ("P", "precision", True),
-    ("MS", "matching_score", True),
-    ("M_mov", "m_mov", True),
-    ("K_mov", "k_mov", True),
-    ("pairs", "num_pairs", False),
-    ("matches", "num_matches", False),
+TABLE_COLUMNS = (
+    ("AUC@5", "auc@5", "percent"),
+    ("AUC@10", "auc@10", "percent"),
+    ("AUC@20", "auc@20", "percent"),
+    ("P", "precision", "percent"),
+    ("MS", "matching_score", "percent"),
+    ("M_mov", "m_mov", "percent"),
+    ("K_mov", "k_mov", "percent"),
+    ("pairs", "num_pairs", "count"),
+    ("matches", "num_matches", "count"),
+    ("ms/pair", "ms_per_pair", "time"),
 )
+"""(header, metric key, format) of the reported table, in the order of the paper's Table 1."""
+
+
+def format_cell(value: float | None, kind: str) -> str:
+    """One table cell: ratios in % with 2 decimals, counts as integers, times with 1 decimal."""
+    if value is None:
+        return "-"
+    if kind == "percent":
+        return f"{100.0 * float(value):.2f}"
+    if kind == "count":
+        return f"{int(value)}"
+    return f"{float(value):.1f}"
 
 
 def format_table(metrics: dict[str, float], title: str) -> str:
-    """Render aggregated metrics as a one-row markdown table; ratios in %, counts as integers.
+    """Render aggregated metrics as a one-row markdown table (cells by :func:`format_cell`).
 
     Keys may carry a stage prefix (``test/auc@5``); a missing key shows as ``-``.
     """
     plain = {key.rsplit("/", 1)[-1]: value for key, value in metrics.items()}
-    header, cells = [], []
-    for label, key, percent in _TABLE_COLUMNS:
-        header.append(label)
-        value = plain.get(key)
-        if value is None:
-            cells.append("-")
-        elif percent:
-            cells.append(f"{100.0 * float(value):.2f}")
-        else:
-            cells.append(f"{int(value)}")
+    header = [label for label, _, _ in TABLE_COLUMNS]
+    cells = [format_cell(plain.get(key), kind) for _, key, kind in TABLE_COLUMNS]
     widths = [max(len(h), len(c)) for h, c in zip(header, cells)]
     lines = [
         f"{title}",

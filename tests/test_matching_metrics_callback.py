@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 
@@ -134,7 +135,15 @@ def test_test_run_writes_hand_computed_metrics_json(tmp_path, capsys):
     assert written["model"] == "replay" and written["data"] == "hand"
     for key, value in EXPECTED.items():
         assert written[key] == pytest.approx(value, abs=1e-3), key
-    assert not [p.name for p in tmp_path.iterdir() if p.name != "metrics.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json", "test_pairs.csv"]
+    with open(tmp_path / "test_pairs.csv") as f:
+        rows = list(csv.DictReader(f))
+    # One row per pair in loader order: A has an exact pose, B too few matches, C none.
+    assert [int(r["num_matches"]) for r in rows] == [16, 3, 0]
+    assert [int(r["num_correct"]) for r in rows] == [14, 3, 0]
+    assert float(rows[0]["pose_error"]) < 0.1
+    assert float(rows[1]["pose_error"]) == math.inf and float(rows[2]["pose_error"]) == math.inf
+    assert [int(r["num_moving_matches"]) for r in rows] == [3, 0, 0]
 
     for key, value in EXPECTED.items():
         assert float(trainer.callback_metrics[key]) == pytest.approx(value, abs=1e-3), key
@@ -181,3 +190,31 @@ def test_metrics_are_finite_for_a_split_without_matches(tmp_path):
     assert written["test/precision"] == 0.0 and written["test/m_mov"] == 0.0
     assert all(math.isfinite(v) for k, v in written.items() if k.startswith("test/"))
     assert written["model"] == "ReplayMatcher"
+
+
+def test_ms_per_pair_is_the_summed_matcher_time_over_the_pairs(tmp_path):
+    class Timed(ReplayMatcher):
+        def test_step(self, batch: dict, batch_idx: int) -> dict:
+            # Batches of 2 and 1 pairs "took" 0.03 s and 0.006 s: 36 ms over 3 pairs = 12 ms.
+            return {**self._step(batch), "matcher_seconds": [0.03, 0.006][batch_idx]}
+
+    pairs, matches = dataset()
+    callback = MatchingMetrics(output_dir=str(tmp_path))
+    trainer = make_trainer()
+    trainer.callbacks.append(callback)
+    trainer.test(Timed(matches), dataloaders=loader(pairs), verbose=False)
+    written = json.loads((tmp_path / "metrics.json").read_text())
+    assert written["test/ms_per_pair"] == pytest.approx(12.0)
+    assert float(trainer.callback_metrics["test/ms_per_pair"]) == pytest.approx(12.0)
+
+
+def test_matcher_module_reports_its_forward_time():
+    from dg_plugin.lit_module import MatcherModule
+
+    pairs, _ = dataset()
+    for pair in pairs:
+        pair["descriptors0"] = torch.randn(len(pair["keypoints0"]), 8)
+        pair["descriptors1"] = torch.randn(len(pair["keypoints1"]), 8)
+    out = MatcherModule("mnn").test_step(collate_pairs(pairs), 0)
+    assert 0.0 < out["matcher_seconds"] < 5.0
+    assert out["pred"]["matches0"].shape == (26,)
