@@ -11,6 +11,7 @@ in time, so any frame can be rendered on its own and the ground truth is exact.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -241,6 +242,89 @@ class EgoMotion:
 
 
 @dataclass(frozen=True)
+class EgoRelativeMotion:
+    """A car that keeps to a lane at the ego's speed plus ``relative_speed`` (m/s).
+
+    Its x is ``ego_x(t) + offset + relative_speed * t`` (``offset`` metres ahead of the camera at
+    t = 0, negative behind), its y the lane's ``y``. With ``relative_speed = 0`` it drives ahead
+    at exactly the ego's speed: its pixels barely move, so matches on it look static.
+    """
+
+    ego: EgoMotion
+    offset: float
+    y: float
+    relative_speed: float = 0.0
+
+    @property
+    def speed(self) -> float:
+        """Mean ground speed (> 0: the object moves, see :attr:`SceneObject.is_moving`)."""
+        return self.ego.v0 + self.relative_speed
+
+    def pose(self, t: float) -> np.ndarray:
+        """(4, 4) object-to-world at time t."""
+        pose = np.eye(4)
+        pose[0, 3] = self.ego.T_world_cam(t)[0, 3] + self.offset + self.relative_speed * t
+        pose[1, 3] = self.y
+        return pose
+
+
+@dataclass(frozen=True)
+class ScriptedCar:
+    """A car placed relative to the ego, for the graded VO sequences (:mod:`dg_plugin.sim.presets`).
+
+    Attributes:
+        kind: ``"oncoming"`` (opposite direction, in the lane next to the ego, passing it at
+            ``pass_fraction`` of the sequence), ``"overtaking"`` (same direction, in the lane on
+            the ego's other side, ``relative_speed`` faster, level with the camera at
+            ``pass_fraction``) or ``"lead"`` (ahead in the ego's lane by ``gap`` metres at the
+            ego's own speed).
+        pass_fraction: when an oncoming / overtaking car is level with the camera, as a share of
+            the sequence's duration.
+        speed: ground speed of an oncoming car, m/s.
+        relative_speed: speed over the ego of an overtaking car, m/s.
+        gap: distance ahead of the camera of a lead car, metres.
+    """
+
+    kind: str
+    pass_fraction: float = 0.5
+    speed: float = 10.0
+    relative_speed: float = 4.0
+    gap: float = 12.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("oncoming", "overtaking", "lead"):
+            raise ValueError(f"ScriptedCar.kind must be oncoming, overtaking or lead, got "
+                             f"{self.kind!r}")
+
+
+def add_scripted_cars(scene: "Scene", cars: tuple[ScriptedCar, ...]) -> "Scene":
+    """``scene`` plus ``cars`` as moving car objects (ids after the existing ones).
+
+    Their shapes and textures come from a generator of their own, so the rest of the scene is
+    exactly what :func:`generate_scene` sampled for the same config.
+    """
+    if not cars:
+        return scene
+    cfg, ego = scene.config, scene.ego
+    rng = np.random.default_rng([cfg.seed, 0x5C417])
+    lane = cfg.lane_width
+    next_id = max((obj.id for obj in scene.objects), default=0) + 1
+    objects = list(scene.objects)
+    for k, car in enumerate(cars):
+        t_pass = car.pass_fraction * cfg.duration
+        if car.kind == "oncoming":  # inner lane of the -x direction, next to the ego's lane
+            x0 = ego.T_world_cam(t_pass)[0, 3] + car.speed * t_pass
+            motion = Motion((float(x0), ego.y_lane + lane), float(np.pi), float(car.speed))
+        elif car.kind == "overtaking":  # the other +x lane, on the ego's right
+            motion = EgoRelativeMotion(ego, -car.relative_speed * t_pass, ego.y_lane - lane,
+                                       float(car.relative_speed))
+        else:
+            motion = EgoRelativeMotion(ego, float(car.gap), ego.y_lane, 0.0)
+        objects.append(SceneObject(next_id + k, "car", _car_boxes(rng), motion))
+    return dataclasses.replace(scene, objects=tuple(objects))
+
+
+@dataclass(frozen=True)
 class Scene:
     """A sampled street: static boxes, objects, intersections, the ego and the exposure curve."""
 
@@ -458,4 +542,5 @@ def generate_scene(cfg: StreetConfig) -> Scene:
 
 
 __all__ = ["CLASSES", "StreetConfig", "Scene", "SceneObject", "Box", "Motion", "Appearance",
-           "EgoMotion", "generate_scene", "rot_z", "TEXTURE_NAMES"]
+           "EgoMotion", "EgoRelativeMotion", "ScriptedCar", "add_scripted_cars", "generate_scene",
+           "rot_z", "TEXTURE_NAMES"]

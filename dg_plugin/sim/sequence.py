@@ -31,7 +31,8 @@ import numpy as np
 
 from dg_plugin.io import write_atomic
 from dg_plugin.sim.render import box_poses, build_box_table, object_poses, render_view
-from dg_plugin.sim.scene import CLASSES, StreetConfig, generate_scene
+from dg_plugin.sim.scene import (CLASSES, ScriptedCar, StreetConfig, add_scripted_cars,
+                                 generate_scene)
 
 
 @dataclass(frozen=True)
@@ -89,11 +90,14 @@ class StreetSequence:
         fps: frame rate, Hz.
         instances: id -> :class:`InstanceInfo`.
         config: the :class:`StreetConfig` it was rendered from (None if unknown).
+        scripted_cars: the :class:`~dg_plugin.sim.scene.ScriptedCar` s added to the scene.
     """
 
     def __init__(self, K: np.ndarray, baseline: float, image_size: tuple[int, int],
                  num_frames: int, fps: float, instances: dict[int, InstanceInfo],
-                 frame_fn: Callable[[int], Frame], config: StreetConfig | None = None) -> None:
+                 frame_fn: Callable[[int], Frame], config: StreetConfig | None = None,
+                 scripted_cars: tuple[ScriptedCar, ...] = ()) -> None:
+        self.scripted_cars = tuple(scripted_cars)
         self.K = K
         self.baseline = baseline
         self.image_size = image_size
@@ -134,13 +138,16 @@ def _to_uint8(radiance: np.ndarray, gain: float, blur_sigma: float, noise_std: f
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
 
 
-def render_sequence(cfg: StreetConfig) -> StreetSequence:
+def render_sequence(cfg: StreetConfig,
+                    scripted_cars: tuple[ScriptedCar, ...] = ()) -> StreetSequence:
     """Sample the scene of ``cfg.seed``; frames render lazily (each one is independent).
 
-    Frame ``i`` depends only on ``(cfg, i)``: sensor noise comes from a generator seeded by
-    ``(seed, i, camera)``.
+    Frame ``i`` depends only on ``(cfg, scripted_cars, i)``: sensor noise comes from a generator
+    seeded by ``(seed, i, camera)``. ``scripted_cars`` (default none) adds cars placed relative
+    to the ego (:func:`dg_plugin.sim.scene.add_scripted_cars`) to the sampled scene.
     """
-    scene = generate_scene(cfg)
+    scripted_cars = tuple(scripted_cars)
+    scene = add_scripted_cars(generate_scene(cfg), scripted_cars)
     table = build_box_table(scene)
     K = intrinsics(cfg)
     right_offset = np.eye(4)
@@ -171,7 +178,7 @@ def render_sequence(cfg: StreetConfig) -> StreetSequence:
                      instance_poses={obj.id: pose for obj, pose in zip(scene.objects, poses)})
 
     return StreetSequence(K, cfg.baseline, cfg.image_size, cfg.num_frames, cfg.fps, instances,
-                          frame_fn, cfg)
+                          frame_fn, cfg, scripted_cars)
 
 
 # Disk -----------------------------------------------------------------------------------------
@@ -207,6 +214,8 @@ def save_sequence(seq: StreetSequence, folder: str | Path) -> Path:
     calib = {"K": seq.K.tolist(), "baseline": seq.baseline, "image_size": list(seq.image_size),
              "fps": seq.fps, "num_frames": seq.num_frames, "classes": list(CLASSES),
              "config": config}
+    if getattr(seq, "scripted_cars", ()):  # only then, so default folders stay byte-identical
+        calib["scripted_cars"] = [dataclasses.asdict(car) for car in seq.scripted_cars]
     times, poses, instance_poses = [], [], []
     for frame in seq:
         name = f"{frame.index:06d}"
@@ -300,4 +309,5 @@ def load_sequence(folder: str | Path) -> StreetSequence:
 
     return StreetSequence(np.array(calib["K"], np.float64), float(calib["baseline"]),
                           tuple(calib["image_size"]), int(calib["num_frames"]),
-                          float(calib["fps"]), instances, frame_fn, config)
+                          float(calib["fps"]), instances, frame_fn, config,
+                          tuple(ScriptedCar(**car) for car in calib.get("scripted_cars", ())))
