@@ -71,7 +71,9 @@ class CachedFeatures:
 
     Args:
         features: the features config: ``name`` (``sift`` / ``superpoint``) and the other
-            keyword arguments of :func:`dg_plugin.features.extract`.
+            keyword arguments of :func:`dg_plugin.features.extract`, plus optionally
+            ``descriptor_dim``: the size the extractor must give (checked, not passed on, and
+            not part of the cache key).
         cache_dir: the parent folder of the per-config folders.
     """
 
@@ -80,6 +82,8 @@ class CachedFeatures:
         if "name" not in self.features:
             raise ValueError(f"the features config needs a `name` (sift / superpoint), got "
                              f"{sorted(self.features)}")
+        dim = self.features.pop("descriptor_dim", None)
+        self.descriptor_dim = None if dim is None else int(dim)
         self.key = config_key(self.features)
         self.folder = Path(cache_dir) / self.key
 
@@ -97,6 +101,10 @@ class CachedFeatures:
         kwargs = {k: v for k, v in self.features.items() if k != "name"}
         out = extract(gray, features=self.features["name"], **kwargs)
         arrays = {key: out[key].numpy().astype(np.float32) for key in FEATURE_KEYS}
+        dim = arrays["descriptors"].shape[1]
+        if self.descriptor_dim is not None and dim != self.descriptor_dim:
+            raise ValueError(f"features {self.features['name']!r} give {dim}-d descriptors but "
+                             f"the features config says descriptor_dim: {self.descriptor_dim}")
         self.folder.mkdir(parents=True, exist_ok=True)
         save_npz_atomic(path, arrays)
         return arrays
@@ -239,6 +247,8 @@ class StreetDataModule(PairDataModule):
         batch_size: pairs per batch.
         num_workers: DataLoader worker processes.
         pin_memory: passed to the DataLoaders.
+        descriptor_dim: the descriptor size of the features (conf: ``${features.descriptor_dim}``,
+            which the models' ``input_dim`` reads); extraction fails when it differs.
     """
 
     def __init__(self, cache_dir: str, features: Mapping[str, Any] | None = None,
@@ -250,7 +260,8 @@ class StreetDataModule(PairDataModule):
                  max_temporal_pairs: int | None = None, stereo_fraction: float = 0.25,
                  depth: str = "sgbm", match_px: float = 3.0, unmatchable_px: float = 50.0,
                  interpolation: str = "nearest", label_workers: int = 0, batch_size: int = 8,
-                 num_workers: int = 0, pin_memory: bool = False) -> None:
+                 num_workers: int = 0, pin_memory: bool = False,
+                 descriptor_dim: int | None = None) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)
         if not 0.0 <= stereo_fraction <= 1.0:
@@ -262,8 +273,13 @@ class StreetDataModule(PairDataModule):
                 raise ValueError(f"num_{split}_sequences must be in [0, 100000), got {count}")
         self.num_sequences = counts
         self.cache_root = Path(cache_dir) / "street"
-        self.features_fn = CachedFeatures(features or DEFAULT_FEATURES,
-                                          self.cache_root / "features")
+        features = dict(features or DEFAULT_FEATURES)
+        if descriptor_dim is not None:
+            if features.get("descriptor_dim", descriptor_dim) != descriptor_dim:
+                raise ValueError(f"data descriptor_dim {descriptor_dim} differs from the features "
+                                 f"config's descriptor_dim {features['descriptor_dim']}")
+            features["descriptor_dim"] = descriptor_dim
+        self.features_fn = CachedFeatures(features, self.cache_root / "features")
         self.label_config = LabelConfig(match_px=match_px, unmatchable_px=unmatchable_px,
                                         interpolation=interpolation)
         self.depth_source = make_depth_source(depth)
@@ -384,3 +400,38 @@ class StreetDataModule(PairDataModule):
             self.data_val = self._dataset("val")
         if stage in (None, "test") and self.data_test is None:
             self.data_test = self._dataset("test")
+
+    def raw_sequences(self, split: str, num_frames: int = 80,
+                      grades: Sequence[str] = ("low", "medium", "high"),
+                      seed: int | None = None) -> list[tuple[str, CachedSequence]]:
+        """``[(name, sequence)]`` for visual odometry (``vo.py``); rendered once, never labelled.
+
+        ``"test"``: the VO sequences graded by dynamic-object density
+        (:func:`dg_plugin.sim.presets.vo_scene`: one per grade, ``num_frames`` long, at this
+        datamodule's image size and fps, base seed ``seed`` or the datamodule's), cached under
+        ``street/vo_sequences/``. ``"train"`` / ``"val"``: this datamodule's own sequences.
+        """
+        from dg_plugin.sim.presets import vo_scene
+
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
+        out = []
+        if split != "test":
+            for index in range(self.num_sequences[split]):
+                name, folder, _ = self._folders(split, index)
+                if not (folder / "calib.json").is_file():
+                    save_sequence(render_sequence(self.street_config(split, index)), folder)
+                out.append((name, CachedSequence(folder, name)))
+            return out
+        base = int(self.hparams.seed if seed is None else seed)
+        for grade in grades:
+            config, cars = vo_scene(grade, seed=base, num_frames=num_frames,
+                                    fps=float(self.hparams.fps),
+                                    image_size=tuple(int(v) for v in self.hparams.image_size))
+            key = config_key([dataclasses.asdict(config), [dataclasses.asdict(c) for c in cars]])
+            folder = self.cache_root / "vo_sequences" / f"{grade}_seed{config.seed:06d}_{key}"
+            if not (folder / "calib.json").is_file():  # calib.json is written last
+                log.info("Rendering VO sequence %s into %s", grade, folder)
+                save_sequence(render_sequence(config, cars), folder)
+            out.append((f"street_{grade}", CachedSequence(folder, f"street_{grade}")))
+        return out
