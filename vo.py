@@ -1,0 +1,315 @@
+"""Stereo visual odometry with a zoo matcher: ``python vo.py model=mnn data=street``.
+
+For every sequence of ``datamodule.raw_sequences(split)`` (the graded street VO sequences for
+``data=street``), runs :class:`dg_plugin.vo.StereoVO` with the configured features, matcher and
+depth, and writes into the run folder:
+
+- ``vo_metrics.json``: per sequence ATE (4-DoF and SE(3)), RPE per length and averaged,
+  tracking losses and re-initialisations, inliers on moving objects, the dynamic grade;
+- ``trajectory_<seq>.txt``: the estimate in TUM format (the world frame of the ground truth's
+  first pose, unaligned);
+- ``trajectories.png`` (top views) and ``rpe.png`` (RPE against sub-trajectory length).
+
+``python vo.py -m model=mnn,lightglue,dynamicglue ckpts.lightglue=... ckpts.dynamicglue=...``
+also (re)writes ``vo_comparison.md`` in the sweep folder after every job: one row per
+(sequence, model). ``vo(cfg)`` is the plain function tests call. See docs/vo.md.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import hydra
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+log = logging.getLogger(__name__)
+
+METRICS_FILE = "vo_metrics.json"
+COMPARISON_FILE = "vo_comparison.md"
+
+
+# Building blocks ------------------------------------------------------------------------------
+
+def model_name(cfg: DictConfig) -> str:
+    """The ``model=`` choice (e.g. ``dynamicglue_cpu``), or the matcher name outside Hydra."""
+    from hydra.core.hydra_config import HydraConfig
+
+    try:
+        choice = HydraConfig.get().runtime.choices.get("model")
+    except ValueError:  # HydraConfig not set: vo() called directly
+        choice = None
+    return str(cfg.get("model_name") or choice or cfg.model.matcher)
+
+
+def checkpoint_for(cfg: DictConfig, name: str) -> str | None:
+    """``ckpt_path`` if set, else ``ckpts[name]``; a relative path is taken from ``paths.root_dir``."""
+    path = cfg.get("ckpt_path") or (cfg.get("ckpts") or {}).get(name)
+    if path is None:
+        return None
+    path = Path(str(path))
+    if not path.is_absolute():
+        path = Path(cfg.paths.root_dir) / path
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint {path} for model={name} does not exist (set by "
+                                f"{'ckpt_path' if cfg.get('ckpt_path') else f'ckpts.{name}'}); "
+                                f"train one first, see docs/vo.md")
+    return str(path)
+
+
+def build_matcher(cfg: DictConfig, name: str) -> tuple[Any, str | None]:
+    """``(PairMatcher, checkpoint or None)`` for ``cfg.model``.
+
+    A matcher with weights needs a checkpoint unless ``allow_untrained`` (random weights, for
+    smoke tests only).
+    """
+    from dg_plugin.api import load_matcher
+
+    ckpt = checkpoint_for(cfg, name)
+    if ckpt is not None:
+        return load_matcher(ckpt, device=cfg.device), ckpt
+    conf = OmegaConf.to_container(cfg.model.get("matcher_conf") or {}, resolve=True)
+    matcher = load_matcher(str(cfg.model.matcher), device=cfg.device, **conf)
+    if any(True for _ in matcher.parameters()) and not cfg.get("allow_untrained"):
+        raise ValueError(f"model={name} has weights to learn but no checkpoint was given: pass "
+                         f"ckpt_path=<file.ckpt> or ckpts.{name}=<file.ckpt> (training commands "
+                         f"in docs/vo.md), or allow_untrained=true for a smoke test")
+    return matcher, None
+
+
+class _Features:
+    """``image -> {keypoints, descriptors}`` numpy, cached per image (datamodules.street)."""
+
+    def __init__(self, features: Mapping[str, Any], cache_dir: Path) -> None:
+        from datamodules.street import CachedFeatures
+
+        self.cached = CachedFeatures(features, cache_dir)
+        self.dim: int | None = None
+
+    def __call__(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        out = self.cached(image)
+        self.dim = int(out["descriptors"].shape[1]) if out["descriptors"].ndim == 2 else None
+        return out
+
+
+def sequence_ground_truth(seq: Any) -> tuple[np.ndarray, float | None]:
+    """``(poses (N, 4, 4) with NaN where none, mean moving-pixel share or None)``.
+
+    The share needs the frames' ``instance`` maps and ``seq.instances`` (renderer truth).
+    """
+    from dg_plugin.labels.protocol import instance_is_moving, valid_pose
+    from dg_plugin.vo.metrics import moving_pixel_share
+
+    flags = instance_is_moving(seq)
+    moving = [key for key, is_moving in (flags or {}).items() if is_moving]
+    poses = np.full((seq.num_frames, 4, 4), np.nan)
+    shares = []
+    for i in range(seq.num_frames):
+        frame = seq.frame(i)
+        pose = valid_pose(frame)
+        if pose is not None:
+            poses[i] = pose
+        instance = getattr(frame, "instance", None)
+        if flags is not None and instance is not None:
+            shares.append(moving_pixel_share(instance, moving))
+    return poses, (float(np.mean(shares)) if shares else None)
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+def evaluate_sequence(result: Any, ground_truth: np.ndarray, share: float | None,
+                      cfg: DictConfig) -> dict[str, Any]:
+    """The metrics of one sequence (see ``vo_metrics.json`` in docs/vo.md)."""
+    from dg_plugin.vo.metrics import ate, dynamic_label, mean_rpe, rpe
+
+    up = list(cfg.metrics.up_axis)
+    per_length = rpe(result.poses, ground_truth, list(cfg.metrics.rpe_lengths))
+    tracked = result.tracked.copy()
+    tracked[0] = False  # frame 0 is the initial pose, not a PnP result
+    inliers = result.num_inliers[tracked]
+    on_moving = result.inliers_on_moving[tracked]
+    known = on_moving >= 0
+    return {
+        "num_frames": int(len(result.poses)),
+        "dynamic_share": share,
+        "dynamic_label": dynamic_label(share, tuple(cfg.metrics.dynamic_thresholds)),
+        "ate_4dof": ate(result.poses, ground_truth, "4dof", up),
+        "ate_se3": ate(result.poses, ground_truth, "se3", up),
+        "rpe": per_length,
+        "rpe_mean": mean_rpe(per_length),
+        "tracking_losses": len(result.lost_frames),
+        "lost_frames": [int(i) for i in result.lost_frames],
+        "failure_reasons": {str(k): v for k, v in result.failure_reasons.items()},
+        "reinitialisations": len(result.reinitialisations),
+        "num_keyframes": len(result.keyframes),
+        "mean_matches": _finite_or_none(result.num_matches[tracked].mean()) if tracked.any()
+        else None,
+        "mean_inliers": _finite_or_none(inliers.mean()) if len(inliers) else None,
+        "inliers_on_moving_pct": (100.0 * float(on_moving[known].sum()) / max(1, int(
+            inliers[known].sum()))) if known.any() else None,
+    }
+
+
+# The run --------------------------------------------------------------------------------------
+
+def vo(cfg: DictConfig) -> dict[str, Any]:
+    """Run the VO on every sequence of ``cfg.split`` and write the outputs (module docstring).
+
+    Returns:
+        The content of ``vo_metrics.json``.
+    """
+    from dg_plugin.depth import make_depth_source
+    from dg_plugin.io import write_atomic
+    from dg_plugin.vo import StereoVO, VOConfig
+    from dg_plugin.vo.metrics import align_trajectory, write_trajectory
+    from dg_plugin.vo.plots import draw_rpe, draw_trajectories
+
+    name = model_name(cfg)
+    output_dir = Path(cfg.paths.output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    matcher, ckpt = build_matcher(cfg, name)
+    datamodule = hydra.utils.instantiate(cfg.data, _convert_="all")
+    if not hasattr(datamodule, "raw_sequences"):
+        raise TypeError(f"data={cfg.data._target_} has no raw_sequences(split) method; vo.py "
+                        f"needs it to read whole sequences")
+    options = OmegaConf.to_container(cfg.sequence_options, resolve=True) \
+        if cfg.get("sequence_options") else {}
+    sequences = datamodule.raw_sequences(cfg.split, **options)
+    if not sequences:
+        raise ValueError(f"data={cfg.data._target_} has no {cfg.split} sequences")
+    features = _Features(OmegaConf.to_container(cfg.features, resolve=True),
+                         Path(cfg.paths.cache_dir) / "vo" / "features")
+    depth_options = OmegaConf.to_container(cfg.depth, resolve=True)
+    odometry = StereoVO(matcher, features, make_depth_source(**depth_options),
+                        VOConfig(**OmegaConf.to_container(cfg.odometry, resolve=True)))
+
+    report: dict[str, Any] = {"model": name, "matcher": getattr(matcher, "name", None),
+                              "checkpoint": ckpt, "data": str(cfg.data._target_),
+                              "split": cfg.split, "depth": depth_options,
+                              "features": OmegaConf.to_container(cfg.features, resolve=True),
+                              "sequences": {}}
+    pictures: dict[str, Any] = {}
+    curves: dict[str, Any] = {}
+    for seq_name, seq in sequences:
+        ground_truth, share = sequence_ground_truth(seq)
+        first = ground_truth[0] if np.isfinite(ground_truth[0]).all() else None
+        start = time.perf_counter()
+        result = odometry.run(seq, initial_pose=first)
+        seconds = time.perf_counter() - start
+        if features.dim is not None and getattr(matcher, "descriptor_dim", None) not in (
+                None, features.dim):
+            raise ValueError(f"model={name} expects {matcher.descriptor_dim}-d descriptors but "
+                             f"features={cfg.features.name} gives {features.dim}-d")
+        metrics = evaluate_sequence(result, ground_truth, share, cfg)
+        metrics["seconds"] = seconds
+        report["sequences"][seq_name] = metrics
+        write_trajectory(output_dir / f"trajectory_{seq_name}.txt", result.timestamps,
+                         result.poses)
+        aligned = align_trajectory(result.poses, ground_truth, "4dof", list(cfg.metrics.up_axis))
+        pictures[seq_name] = (ground_truth[:, :3, 3], aligned[:, :3, 3], result.lost_frames)
+        curves[seq_name] = metrics["rpe"]
+        log.info("%s / %s: ATE 4-DoF %s m, SE(3) %s m, %d lost, %.1f s", name, seq_name,
+                 _fmt(metrics["ate_4dof"]["rmse"]), _fmt(metrics["ate_se3"]["rmse"]),
+                 metrics["tracking_losses"], seconds)
+    report["summary"] = _summary(report["sequences"])
+    write_atomic(output_dir / METRICS_FILE, json.dumps(report, indent=1))
+    draw_trajectories(output_dir / "trajectories.png", pictures,
+                      plane=tuple(cfg.plots.top_view_axes))
+    draw_rpe(output_dir / "rpe.png", curves)
+    sweep_dir = _sweep_dir()
+    if sweep_dir is not None:
+        write_comparison(sweep_dir)
+    return report
+
+
+def _summary(sequences: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    def mean(values: list) -> float | None:
+        values = [v for v in values if v is not None]
+        return float(np.mean(values)) if values else None
+
+    rows = list(sequences.values())
+    return {"ate_4dof_rmse_mean": mean([r["ate_4dof"]["rmse"] for r in rows]),
+            "ate_se3_rmse_mean": mean([r["ate_se3"]["rmse"] for r in rows]),
+            "rpe_translation_pct_mean": mean([r["rpe_mean"]["translation_pct"] for r in rows]),
+            "rpe_rotation_deg_per_m_mean": mean([r["rpe_mean"]["rotation_deg_per_m"]
+                                                 for r in rows]),
+            "tracking_losses": int(sum(r["tracking_losses"] for r in rows)),
+            "reinitialisations": int(sum(r["reinitialisations"] for r in rows))}
+
+
+def _sweep_dir() -> Path | None:
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    try:
+        hydra_cfg = HydraConfig.get()
+    except ValueError:
+        return None
+    if hydra_cfg.mode != RunMode.MULTIRUN:
+        return None
+    return Path(hydra_cfg.sweep.dir)
+
+
+# Comparison table -----------------------------------------------------------------------------
+
+def _fmt(value: float | None, digits: int = 3) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def write_comparison(sweep_dir: str | Path, baseline: str = "mnn") -> Path:
+    """``vo_comparison.md`` from every ``*/vo_metrics.json`` below ``sweep_dir`` (atomic).
+
+    One row per (sequence, model), sorted by sequence then model; ``ΔATE`` is the change of
+    the 4-DoF ATE against ``baseline`` on the same sequence, when the sweep has it.
+    """
+    from dg_plugin.io import write_atomic
+
+    sweep_dir = Path(sweep_dir)
+    reports = []
+    for path in sorted(sweep_dir.glob(f"*/{METRICS_FILE}")):
+        try:
+            reports.append(json.loads(path.read_text()))
+        except ValueError as error:
+            raise ValueError(f"{path} is not valid JSON ({error})") from error
+    base = {seq: m["ate_4dof"]["rmse"] for r in reports if r["model"] == baseline
+            for seq, m in r["sequences"].items()}
+    rows = sorted(((seq, r["model"], m) for r in reports for seq, m in r["sequences"].items()),
+                  key=lambda row: (row[0], row[1]))
+    lines = [f"# VO comparison ({sweep_dir.name})", "",
+             "ATE: RMSE of positions after position + yaw (4-DoF) or SE(3) alignment. RPE: mean "
+             "over the sub-trajectory lengths. Dynamic: share of pixels on moving objects. "
+             f"ΔATE: 4-DoF ATE change against {baseline} on the same sequence.", "",
+             "| sequence | dynamic | model | ATE 4-DoF (m) | ATE SE(3) (m) | ΔATE | RPE (%) | "
+             "RPE (deg/m) | lost | inliers on moving (%) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for seq, model, m in rows:
+        share = m["dynamic_share"]
+        dynamic = m["dynamic_label"] + ("" if share is None else f" ({100 * share:.1f}%)")
+        ate4 = m["ate_4dof"]["rmse"]
+        delta = "n/a"
+        if ate4 is not None and base.get(seq) and model != baseline:
+            delta = f"{100.0 * (ate4 - base[seq]) / base[seq]:+.0f}%"
+        lines.append(f"| {seq} | {dynamic} | {model} | {_fmt(ate4)} | "
+                     f"{_fmt(m['ate_se3']['rmse'])} | {delta} | "
+                     f"{_fmt(m['rpe_mean']['translation_pct'], 2)} | "
+                     f"{_fmt(m['rpe_mean']['rotation_deg_per_m'], 4)} | "
+                     f"{m['tracking_losses']} | {_fmt(m['inliers_on_moving_pct'], 1)} |")
+    path = sweep_dir / COMPARISON_FILE
+    write_atomic(path, "\n".join(lines) + "\n")
+    return path
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="vo")
+def main(cfg: DictConfig) -> float | None:
+    report = vo(cfg)
+    return report["summary"]["ate_4dof_rmse_mean"]
+
+
+if __name__ == "__main__":
+    main()
