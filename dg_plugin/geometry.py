@@ -171,3 +171,214 @@ def cross_edge_features(points0: Tensor, points1: Tensor, edges_0to1: Tensor, ed
 def fallback_log_distance(fallback_distance: float = 1e2, eps: float = 1e-8) -> float:
     """The constant log-distance feature of a pair without ``F`` (:func:`cross_edge_features`)."""
     return math.log(fallback_distance + eps)
+
+
+# ONNX-exportable versions ---------------------------------------------------------------------
+#
+# ONNX has no SVD, eigen-decomposition, matrix inverse or linear solve, so the functions below
+# compute the same quantities as the ones above from matrix products, square roots and divisions
+# only, with a fixed number of steps and no data-dependent Python branches (degenerate cases are
+# reported by a ``valid`` tensor instead of ``None``). :mod:`dg_plugin.onnx` traces them; in
+# PyTorch they also run as ordinary functions. They work in float64 like the reference.
+
+# Repeated squarings of the inverse in smallest_symmetric_eigenvector: the k-th eigenvalue ratio
+# r = (l1 + shift) / (l2 + shift) of the inverse is raised to the power 2**SQUARINGS.
+EIGEN_SQUARINGS = 24
+# Relative shift (times the trace) that keeps the Cholesky factorisation of a PSD matrix defined.
+EIGEN_SHIFT = 1e-13
+
+
+def inverse_3x3(matrix: Tensor) -> Tensor:
+    """The inverse of ``(3, 3)`` matrices ``(..., 3, 3)`` by the adjugate over the determinant."""
+    m = matrix
+    cofactor = torch.stack([
+        m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1],
+        m[..., 0, 2] * m[..., 2, 1] - m[..., 0, 1] * m[..., 2, 2],
+        m[..., 0, 1] * m[..., 1, 2] - m[..., 0, 2] * m[..., 1, 1],
+        m[..., 1, 2] * m[..., 2, 0] - m[..., 1, 0] * m[..., 2, 2],
+        m[..., 0, 0] * m[..., 2, 2] - m[..., 0, 2] * m[..., 2, 0],
+        m[..., 0, 2] * m[..., 1, 0] - m[..., 0, 0] * m[..., 1, 2],
+        m[..., 1, 0] * m[..., 2, 1] - m[..., 1, 1] * m[..., 2, 0],
+        m[..., 0, 1] * m[..., 2, 0] - m[..., 0, 0] * m[..., 2, 1],
+        m[..., 0, 0] * m[..., 1, 1] - m[..., 0, 1] * m[..., 1, 0],
+    ], dim=-1).reshape(*m.shape[:-2], 3, 3)
+    determinant = (m[..., 0, 0] * cofactor[..., 0, 0] + m[..., 0, 1] * cofactor[..., 1, 0]
+                   + m[..., 0, 2] * cofactor[..., 2, 0])
+    return cofactor / determinant[..., None, None]
+
+
+def normalize_keypoints_exportable(keypoints: Tensor, K: Tensor) -> Tensor:
+    """:func:`normalize_keypoints` with intrinsics ``K (3, 3)``, without ``torch.linalg.solve``.
+
+    Without intrinsics, ``K = [[s, 0, W/2], [0, s, H/2], [0, 0, 1]]`` with ``s = max(W, H)``
+    gives the image-size normalisation (:func:`intrinsics_from_image_size`).
+    """
+    K_inv = inverse_3x3(K.to(torch.float64))
+    points = keypoints.to(torch.float64)
+    camera = points @ K_inv[:, :2].T + K_inv[:, 2]
+    return (camera[:, :2] / camera[:, 2:]).to(keypoints.dtype)
+
+
+def intrinsics_from_image_size(image_size: Tensor) -> Tensor:
+    """The ``K (3, 3)`` whose normalisation equals the image-size one of
+    :func:`normalize_keypoints`: ``(x - W/2) / max(W, H)``, ``(y - H/2) / max(W, H)``."""
+    size = torch.as_tensor(image_size, dtype=torch.float64)
+    scale = size.max()
+    return torch.tensor([[scale, 0.0, size[0] / 2], [0.0, scale, size[1] / 2], [0.0, 0.0, 1.0]],
+                        dtype=torch.float64)
+
+
+def _cholesky_inverse(matrix: Tensor) -> Tensor:
+    """The inverse of a symmetric positive definite ``(n, n)`` matrix through an unrolled
+    Cholesky factorisation ``A = L L^T`` (no pivoting needed for SPD matrices) and
+    ``A^-1 = L^-T L^-1``; ``n`` is fixed at trace time."""
+    n = matrix.shape[-1]
+    columns: list[Tensor] = []
+    eye = torch.eye(n, dtype=matrix.dtype, device=matrix.device)
+    for j in range(n):
+        column = matrix[:, j]
+        if j > 0:
+            lower = torch.stack(columns, 1)  # (n, j)
+            column = column - lower @ lower[j]
+        pivot = column[j].clamp_min(torch.finfo(matrix.dtype).tiny).sqrt()
+        columns.append(column / pivot * (torch.arange(n, device=matrix.device) >= j))
+    lower = torch.stack(columns, 1)
+    # Forward substitution for L^-1, one row at a time.
+    rows: list[Tensor] = []
+    for i in range(n):
+        row = eye[i]
+        if i > 0:
+            row = row - lower[i, :i] @ torch.stack(rows, 0)
+        rows.append(row / lower[i, i])
+    lower_inverse = torch.stack(rows, 0)
+    return lower_inverse.T @ lower_inverse
+
+
+def smallest_symmetric_eigenvector(matrix: Tensor, squarings: int = EIGEN_SQUARINGS,
+                                   shift: float = EIGEN_SHIFT) -> Tensor:
+    """A unit eigenvector of the smallest eigenvalue of a symmetric PSD ``(n, n)`` matrix.
+
+    What ``torch.linalg.eigh(matrix)[1][:, 0]`` gives (up to sign), computed by inverse
+    iteration accelerated by repeated squaring: ``P = (A + s I)^-1`` (Cholesky, see
+    :func:`_cholesky_inverse`) is squared ``squarings`` times (renormalised each time), which
+    turns it into ``v v^T`` with ``v`` the wanted eigenvector, unless the two smallest
+    eigenvalues agree to about ``2^-squarings`` relative (where ``eigh``'s vector is not
+    defined either). The largest column of the result, refined by one more inverse-iteration
+    step, is ``v``. ``shift`` (times the trace) keeps ``A + s I`` positive definite when ``A``
+    is singular or rounded slightly indefinite.
+    """
+    n = matrix.shape[-1]
+    eye = torch.eye(n, dtype=matrix.dtype, device=matrix.device)
+    # (matrix * eye).sum() rather than diagonal(), which exports as a conditional.
+    scale = (matrix * eye).sum().clamp_min(torch.finfo(matrix.dtype).tiny)
+    normalised = matrix / scale
+    inverse = _cholesky_inverse(normalised + shift * eye)
+    power = inverse / inverse.abs().amax()
+    for _ in range(squarings):
+        power = power @ power
+        power = power / power.abs().amax()
+    best = power.square().sum(0).argmax()
+    vector = power.index_select(1, best.reshape(1))[:, 0]
+    vector = inverse @ (vector / vector.norm())
+    return vector / vector.norm()
+
+
+def _weighted_point_normalisation(points: Tensor, weights: Tensor) -> Tensor:
+    """Kornia's weighted Hartley normalisation ``T (3, 3)`` of ``points (K, 2)``: weighted
+    centroid to the origin, weighted mean distance ``sqrt(2)`` (kornia's ``normalize_points``
+    with its ``eps = 1e-8``). ``weights`` sum to a positive value."""
+    total = weights.sum()
+    mean = (points * weights[:, None]).sum(0) / total
+    radius = ((points - mean).norm(dim=-1) * weights).sum() / total
+    scale = math.sqrt(2.0) / (radius + 1e-8)
+    zero, one = scale.new_zeros(()), scale.new_ones(())
+    return torch.stack([torch.stack([scale, zero, -scale * mean[0]]),
+                        torch.stack([zero, scale, -scale * mean[1]]),
+                        torch.stack([zero, zero, one])])
+
+
+def _collinear_exportable(points: Tensor, weights: Tensor) -> Tensor:
+    """:func:`_collinear` as a bool tensor, with the 2x2 eigenvalues in closed form."""
+    mean = (weights[:, None] * points).sum(0) / weights.sum()
+    centred = points - mean
+    covariance = (weights[:, None] * centred).T @ centred / weights.sum()
+    a, b, c = covariance[0, 0], covariance[0, 1], covariance[1, 1]
+    half_trace = (a + c) / 2
+    radius = (((a - c) / 2).square() + b.square()).sqrt()
+    smallest, largest = half_trace - radius, half_trace + radius
+    return smallest <= COLLINEAR_RATIO * largest.clamp_min(1e-300)
+
+
+def weighted_fundamental_exportable(points0: Tensor, points1: Tensor, weights: Tensor,
+                                    min_matches: int = MIN_MATCHES) -> tuple[Tensor, Tensor]:
+    """:func:`weighted_fundamental` from products, square roots and divisions only.
+
+    The steps are kornia's ``find_fundamental`` (8-point, weighted): weighted Hartley
+    normalisation of both point sets, the weighted normal matrix ``A^T W A`` of the epipolar
+    constraints, its smallest eigenvector (:func:`smallest_symmetric_eigenvector` instead of
+    ``eigh``), the nearest rank-2 matrix ``F (I - v v^T)`` with ``v`` the smallest eigenvector
+    of ``F^T F``, the denormalisation ``T1^T F T0`` and the scaling ``F[2, 2] = 1`` (kept as is
+    when ``|F[2, 2]| <= 1e-8``). Correspondences with weight 0 take no part, so the caller can
+    pass all keypoints with zero weights for the unmatched ones instead of indexing.
+
+    Args:
+        points0: ``(K, 2)`` normalised coordinates of image 0; ``points1`` ``(K, 2)``.
+        weights: ``(K,)`` nonnegative weights.
+        min_matches: positive weights needed.
+
+    Returns:
+        ``F (3, 3)`` in the input dtype (only meaningful where ``valid``) and ``valid``, a bool
+        scalar: False exactly where :func:`weighted_fundamental` returns None.
+    """
+    dtype = points0.dtype
+    points0, points1 = points0.to(torch.float64), points1.to(torch.float64)
+    weights = weights.to(torch.float64).clamp_min(0.0)
+    enough = (weights > 0).sum() >= min_matches
+    # A stand-in for too few matches keeps every step finite; the result is flagged invalid.
+    safe_weights = torch.where(enough, weights, torch.ones_like(weights))
+    collinear = (_collinear_exportable(points0, safe_weights)
+                 | _collinear_exportable(points1, safe_weights))
+    T0 = _weighted_point_normalisation(points0, safe_weights)
+    T1 = _weighted_point_normalisation(points1, safe_weights)
+    x0 = points0 * T0[0, 0] + T0[:2, 2]
+    x1 = points1 * T1[0, 0] + T1[:2, 2]
+    u0, v0 = x0[:, 0:1], x0[:, 1:2]
+    u1, v1 = x1[:, 0:1], x1[:, 1:2]
+    design = torch.cat([u1 * u0, u1 * v0, u1, v1 * u0, v1 * v0, v1, u0, v0,
+                        torch.ones_like(u0)], dim=1)  # (K, 9), row . vec(F) = x1^T F x0
+    normal = (design * safe_weights[:, None]).T @ design
+    null = smallest_symmetric_eigenvector(normal).reshape(3, 3)
+    right = smallest_symmetric_eigenvector(null.T @ null)
+    rank2 = null - (null @ right[:, None]) @ right[None, :]
+    fundamental = T1.T @ rank2 @ T0
+    corner = fundamental[2, 2]
+    fundamental = torch.where(corner.abs() > 1e-8, fundamental / torch.where(
+        corner.abs() > 1e-8, corner, torch.ones_like(corner)), fundamental)
+    finite = torch.isfinite(fundamental).all() & (fundamental.abs().amax() > 0)
+    valid = enough & ~collinear & finite
+    return torch.where(valid, fundamental, torch.zeros_like(fundamental)).to(dtype), valid
+
+
+def symmetric_epipolar_distance_exportable(points0: Tensor, points1: Tensor, fundamental: Tensor,
+                                           max_distance: float = 1e4) -> Tensor:
+    """:func:`symmetric_epipolar_distance` without kornia's data-dependent branches: the
+    squared distances ``(E,)`` in ``[0, max_distance]``, ``max_distance`` where a line is
+    degenerate or the value is not finite."""
+    p0, p1 = points0.to(torch.float64), points1.to(torch.float64)
+    f = fundamental.to(torch.float64)
+    x, y, u, v = p0[:, 0], p0[:, 1], p1[:, 0], p1[:, 1]
+    line1_a = f[0, 0] * x + f[0, 1] * y + f[0, 2]
+    line1_b = f[1, 0] * x + f[1, 1] * y + f[1, 2]
+    line1_c = f[2, 0] * x + f[2, 1] * y + f[2, 2]
+    line0_a = f[0, 0] * u + f[1, 0] * v + f[2, 0]
+    line0_b = f[0, 1] * u + f[1, 1] * v + f[2, 1]
+    numerator = (u * line1_a + v * line1_b + line1_c).square()
+    norm1 = line1_a.square() + line1_b.square()
+    norm0 = line0_a.square() + line0_b.square()
+    degenerate = (norm1 == 0) | (norm0 == 0)
+    one = torch.ones_like(norm1)
+    distance = numerator * (1.0 / torch.where(degenerate, one, norm1)
+                            + 1.0 / torch.where(degenerate, one, norm0))
+    distance = torch.where(degenerate | torch.isnan(distance),
+                           torch.full_like(distance, max_distance), distance)
+    return distance.clamp(0.0, max_distance).to(points0.dtype)

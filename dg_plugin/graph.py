@@ -27,6 +27,30 @@ def _empty_edges(device: torch.device) -> Tensor:
     return torch.empty(2, 0, dtype=torch.long, device=device)
 
 
+def topk_indices(values: Tensor, k: int, dim: int = 1, largest: bool = True) -> Tensor:
+    """``values.topk(k, dim, largest).indices`` with exact ties broken towards the lower index.
+
+    ``torch.topk`` leaves the choice among equal values at the k-th place unspecified (on CPU it
+    depends on whether it partially sorts or selects), and SIFT returns one location several
+    times, once per orientation, so equal distances are common. Taking the lower index, as
+    ONNX's ``TopK`` does, makes the graph a function of the input (and the exported model,
+    :mod:`dg_plugin.onnx`, equal to this one). Only rows with a tie at the k-th place are
+    sorted (stable) again.
+    """
+    if dim == 0:
+        return topk_indices(values.T, k, 1, largest).T
+    if k >= values.shape[1]:
+        return values.topk(k, dim=1, largest=largest).indices
+    top = values.topk(k + 1, dim=1, largest=largest)
+    indices = top.indices[:, :k]
+    tied = top.values[:, k - 1] == top.values[:, k]
+    if bool(tied.any()):
+        rows = torch.nonzero(tied).squeeze(1)
+        indices = indices.clone()
+        indices[rows] = values[rows].argsort(dim=1, descending=largest, stable=True)[:, :k]
+    return indices
+
+
 def self_knn_edges(keypoints: Tensor, ptr: Tensor, k: int) -> Tensor:
     """Link every keypoint to its ``k`` nearest keypoints of the same image (itself excluded).
 
@@ -38,7 +62,8 @@ def self_knn_edges(keypoints: Tensor, ptr: Tensor, k: int) -> Tensor:
     Returns:
         ``edge_index (2, E)`` into ``keypoints`` with ``E = sum_b N_b * min(k, N_b - 1)``;
         ``edge_index[0]`` is the neighbour, ``edge_index[1]`` the keypoint it links to. Each
-        target's sources are sorted by increasing distance (ties broken by ``torch.topk``).
+        target's sources are sorted by increasing distance (exact ties: lower index first,
+        :func:`topk_indices`).
     """
     edges = []
     for pair in pair_slices(ptr):
@@ -49,7 +74,7 @@ def self_knn_edges(keypoints: Tensor, ptr: Tensor, k: int) -> Tensor:
             continue
         distance = torch.cdist(points, points)
         distance.fill_diagonal_(float("inf"))
-        neighbours = distance.topk(k_pair, dim=1, largest=False).indices  # (n, k_pair)
+        neighbours = topk_indices(distance, k_pair, largest=False)  # (n, k_pair)
         targets = torch.arange(n, device=points.device).repeat_interleave(k_pair)
         edges.append(torch.stack([neighbours.reshape(-1), targets]) + pair.start)
     return torch.cat(edges, 1) if edges else _empty_edges(keypoints.device)
@@ -91,12 +116,12 @@ def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, p
         if similarities is not None:
             similarities.append(similarity)
         k_from1 = min(k, m)
-        sources1 = similarity.topk(k_from1, dim=1).indices  # (n, k): image-1 sources of each i
+        sources1 = topk_indices(similarity, k_from1)  # (n, k): image-1 sources of each i
         targets0 = torch.arange(n, device=device).repeat_interleave(k_from1)
         edges_1to0.append(torch.stack([sources1.reshape(-1) + pair1.start,
                                        targets0 + pair0.start]))
         k_from0 = min(k, n)
-        sources0 = similarity.topk(k_from0, dim=0).indices.T  # (m, k): image-0 sources of each j
+        sources0 = topk_indices(similarity, k_from0, dim=0).T  # (m, k): image-0 sources of j
         targets1 = torch.arange(m, device=device).repeat_interleave(k_from0)
         edges_0to1.append(torch.stack([sources0.reshape(-1) + pair0.start,
                                        targets1 + pair1.start]))
