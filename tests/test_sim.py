@@ -258,3 +258,63 @@ def test_bad_config_is_refused_with_a_named_error():
         StreetConfig(car_speed=(10.0, 3.0))
     with pytest.raises(IndexError):
         render_sequence(StreetConfig(num_frames=2, image_size=(64, 32))).frame(2)
+
+
+# Graded VO scenes (dg_plugin.sim.presets) -------------------------------------------------------
+
+def test_default_scene_is_unchanged_by_the_scripted_car_option():
+    from dg_plugin.sim.scene import add_scripted_cars, generate_scene
+
+    config = StreetConfig(seed=5, num_frames=4, image_size=(96, 48), focal_length=60.0)
+    scene = generate_scene(config)
+    assert add_scripted_cars(scene, ()) is scene
+    plain, empty = render_sequence(config), render_sequence(config, ())
+    assert plain.instances == empty.instances and plain.scripted_cars == ()
+    np.testing.assert_array_equal(plain.frame(2).image_left, empty.frame(2).image_left)
+
+
+def test_high_grade_cars_pass_and_lead_the_ego_as_scripted():
+    from dg_plugin.sim.presets import vo_scene
+    from dg_plugin.sim.scene import add_scripted_cars, generate_scene
+
+    config, cars = vo_scene("high", seed=0, num_frames=60, image_size=(96, 48))
+    base = generate_scene(config)
+    scene = add_scripted_cars(base, cars)
+    # The sampled part of the scene is the same as without the scripted cars.
+    assert scene.objects[:len(base.objects)] == base.objects
+    oncoming, overtaking, lead = scene.objects[len(base.objects):]
+    assert all(obj.is_moving and obj.cls == "car" for obj in (oncoming, overtaking, lead))
+    duration, lane = config.duration, config.lane_width
+    ego_x = lambda t: scene.ego.T_world_cam(t)[0, 3]  # noqa: E731
+    for obj, car, direction in ((oncoming, cars[0], -1.0), (overtaking, cars[1], 1.0)):
+        t_pass = car.pass_fraction * duration
+        # Level with the camera at t_pass, one lane to the side, ahead before / behind after
+        # (oncoming) or behind before / ahead after (overtaking).
+        assert obj.motion.pose(t_pass)[0, 3] == pytest.approx(ego_x(t_pass), abs=1e-9)
+        assert abs(obj.motion.pose(t_pass)[1, 3] - scene.ego.y_lane) == pytest.approx(lane)
+        before = obj.motion.pose(0.0)[0, 3] - ego_x(0.0)
+        after = obj.motion.pose(duration)[0, 3] - ego_x(duration)
+        assert -direction * before > 5.0 and direction * after > 5.0
+    # The lead car keeps its gap exactly: it moves in the world, not relative to the ego.
+    gaps = [lead.motion.pose(t)[0, 3] - ego_x(t) for t in np.linspace(0, duration, 7)]
+    np.testing.assert_allclose(gaps, cars[2].gap, atol=1e-9)
+    assert lead.motion.pose(duration)[0, 3] - lead.motion.pose(0)[0, 3] > 8.0 * duration * 0.9
+
+
+def test_vo_grades_order_the_moving_objects_and_round_trip(tmp_path):
+    from dg_plugin.sim.presets import vo_scene
+
+    counts = {}
+    for grade in ("low", "medium", "high"):
+        config, cars = vo_scene(grade, seed=1, num_frames=3, image_size=(96, 48),
+                                focal_length=60.0)
+        seq = render_sequence(config, cars)
+        counts[grade] = sum(info.is_moving for info in seq.instances.values())
+    assert counts["low"] < counts["medium"] < counts["high"]
+    with pytest.raises(ValueError, match="unknown VO grade"):
+        vo_scene("extreme")
+    config, cars = vo_scene("high", seed=1, num_frames=2, image_size=(96, 48), focal_length=60.0)
+    seq = render_sequence(config, cars)
+    loaded = load_sequence(save_sequence(seq, tmp_path / "high"))
+    assert loaded.scripted_cars == cars and loaded.config == config
+    np.testing.assert_array_equal(loaded.frame(1).instance, seq.frame(1).instance)
