@@ -27,6 +27,10 @@ _MATCHERS: dict[str, Any] = {
 _DATAMODULES: dict[str, Any] = {
     "points": "datamodules.points:PointsDataModule",
     "street": "datamodules.street:StreetDataModule",
+    "tum4seasons": "datamodules.tum4seasons:TUM4SeasonsDataModule",
+    "hilti": "datamodules.hilti:HiltiDataModule",
+    "waymo": "datamodules.waymo:WaymoDataModule",
+    "folder": "datamodules.folder:FolderDataModule",
 }
 _entry_points_loaded = False
 
