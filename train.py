@@ -34,6 +34,40 @@ def instantiate_group(cfg: DictConfig | None) -> list[Any]:
             if isinstance(entry, DictConfig) and "_target_" in entry]
 
 
+def model_choice(cfg: DictConfig) -> str:
+    """The ``model=`` choice of this run (Hydra's runtime choice), else the matcher's name."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        choice = HydraConfig.get().runtime.choices.get("model")
+        if choice:
+            return str(choice)
+    return str(cfg.model.get("matcher", "model"))
+
+
+def apply_model_overrides(cfg: DictConfig) -> DictConfig:
+    """Merge ``cfg.model_overrides[<model>]`` into ``cfg.model`` (per-model settings of a sweep).
+
+    A sweep over ``model=a,b`` cannot give each model its own sizes on the command line, so an
+    experiment may list them: ``model_overrides: {lightglue: {matcher_conf: {n_layers: 3}}}``.
+    The entry of the exact ``model=`` choice is used, else that of the longest name the choice
+    starts with followed by ``_`` (``dynamicglue`` also covers ``dynamicglue_no_time``).
+    Returns a new config; ``cfg`` is unchanged.
+    """
+    table = cfg.get("model_overrides")
+    if not table:
+        return cfg
+    name = model_choice(cfg)
+    keys = [k for k in table if k == name or name.startswith(f"{k}_")]
+    if not keys:
+        return cfg
+    entry = table[max(keys, key=len)]
+    merged = OmegaConf.merge(cfg, {"model": entry})
+    log.info("model_overrides[%s] applied to model=%s: %s", max(keys, key=len), name,
+             OmegaConf.to_container(entry, resolve=True))
+    return merged
+
+
 def resolve_ckpt_path(ckpt_path: str | None, search_dirs: list[str | Path]) -> str | None:
     """``"last"`` -> the newest ``last.ckpt`` in the first of ``search_dirs`` that has one.
 
@@ -62,6 +96,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     register_resolvers()
     if cfg.get("seed") is not None:
         L.seed_everything(cfg.seed, workers=True)
+    cfg = apply_model_overrides(cfg)
 
     log.info("Instantiating datamodule <%s>", cfg.data._target_)
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data, _convert_="all")

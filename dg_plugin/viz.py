@@ -6,6 +6,9 @@ magenta (contours of the instance masks), and optionally the predictions of a zo
 (``--matcher mnn``) or a checkpoint (``--ckpt run/checkpoints/last.ckpt``) as lines: green
 where the label agrees, blue where it disagrees, light grey from an unlabelled keypoint.
 
+:func:`draw_predictions` draws a matcher's output instead of the labels (matched keypoints
+yellow, unmatched red, lines by correctness); ``callbacks/match_visualizer.py`` uses it.
+
 Images and instance masks are found from the file's ``image_path0/1`` (a street sequence
 folder: ``<seq>/left/000012.png`` has its mask at ``<seq>/instance/000012.png``, its instances
 in ``<seq>/instances.json``); ``--image0`` / ``--image1`` override the images.
@@ -98,6 +101,83 @@ def draw_pair(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndarray,
                                             shifts):
             selected = labels >= 0 if labels_value == 0 else labels == labels_value
             for x, y in np.round(np.asarray(keypoints)[selected] + shift).astype(int):
+                cv2.circle(canvas, (int(x), int(y)), 2, colour, -1)
+    return canvas
+
+
+def moving_mask(image_path: str | None, pair_kind: str = "temporal") -> np.ndarray | None:
+    """``(H, W)`` bool pixels of truly moving instances of a street image, or None (no masks)."""
+    if not image_path:
+        return None
+    return _moving_mask(str(image_path), pair_kind)
+
+
+def read_gray_or_blank(image_path: str | None, image_size: Sequence[float]) -> np.ndarray:
+    """The grey image at ``image_path``; a mid-grey canvas of ``image_size`` (W, H) without one
+    (synthetic data has keypoints but no pixels)."""
+    if image_path:
+        return _read_gray(image_path)
+    width, height = (max(int(round(float(v))), 1) for v in image_size)
+    return np.full((height, width), 96, np.uint8)
+
+
+def draw_predictions(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndarray,
+                     keypoints1: np.ndarray, matches: np.ndarray,
+                     correct: np.ndarray | None = None,
+                     moving_mask0: np.ndarray | None = None,
+                     moving_mask1: np.ndarray | None = None,
+                     moving0: np.ndarray | None = None,
+                     moving1: np.ndarray | None = None) -> np.ndarray:
+    """A matcher's output as ``(H, W0 + GAP + W1, 3)`` uint8 BGR, as in the paper's figures.
+
+    Keypoints the matcher matched are yellow, the others red; match lines are green where
+    ``correct`` says so, blue where not, light grey where unknown. Ground-truth moving instances
+    are outlined in magenta from their masks; without masks, keypoints flagged in
+    ``moving0/1`` get a magenta ring instead.
+
+    Args:
+        image0, image1: ``(H, W)`` uint8 grey.
+        keypoints0, keypoints1: ``(N, 2)`` / ``(M, 2)`` pixels (x, y).
+        matches: ``(K, 2)`` predicted index pairs into keypoints0, keypoints1.
+        correct: ``(K,)`` bool per match, or None.
+        moving_mask0, moving_mask1: ``(H, W)`` bool, outlined.
+        moving0, moving1: ``(N,)`` / ``(M,)`` bool, ringed where there is no mask.
+    """
+    import cv2
+
+    matches = np.asarray(matches, np.int64).reshape(-1, 2)
+    keypoints0 = np.asarray(keypoints0, np.float64).reshape(-1, 2)
+    keypoints1 = np.asarray(keypoints1, np.float64).reshape(-1, 2)
+    height = max(image0.shape[0], image1.shape[0])
+    offset = image0.shape[1] + GAP
+    canvas = np.full((height, offset + image1.shape[1], 3), 255, np.uint8)
+    canvas[:image0.shape[0], :image0.shape[1]] = image0[..., None]
+    canvas[:image1.shape[0], offset:] = image1[..., None]
+    shifts = (np.zeros(2), np.array([offset, 0.0]))
+    for mask, flags, keypoints, shift in zip((moving_mask0, moving_mask1), (moving0, moving1),
+                                             (keypoints0, keypoints1), shifts):
+        if mask is not None:
+            if mask.any():
+                contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                               cv2.CHAIN_APPROX_SIMPLE)
+                contours = [c + shift.astype(np.int32) for c in contours]
+                cv2.drawContours(canvas, contours, -1, MOVING_OUTLINE, 2, cv2.LINE_AA)
+        elif flags is not None:
+            for x, y in np.round(keypoints[np.asarray(flags, bool)] + shift).astype(int):
+                cv2.circle(canvas, (int(x), int(y)), 5, MOVING_OUTLINE, 1, cv2.LINE_AA)
+    for k, (i, j) in enumerate(matches):
+        colour = (UNKNOWN_LINE if correct is None else
+                  CORRECT_LINE if bool(correct[k]) else WRONG_LINE)
+        start = tuple(int(v) for v in np.round(keypoints0[i]))
+        end = tuple(int(v) for v in np.round(keypoints1[j] + shifts[1]))
+        cv2.line(canvas, start, end, colour, 1, cv2.LINE_AA)
+    matched = (np.zeros(len(keypoints0), bool), np.zeros(len(keypoints1), bool))
+    matched[0][matches[:, 0]] = True
+    matched[1][matches[:, 1]] = True
+    # Matched last, so a yellow keypoint is never hidden under a red one.
+    for want, colour in ((False, NON_MATCHABLE), (True, MATCHED)):
+        for keypoints, is_matched, shift in zip((keypoints0, keypoints1), matched, shifts):
+            for x, y in np.round(keypoints[is_matched == want] + shift).astype(int):
                 cv2.circle(canvas, (int(x), int(y)), 2, colour, -1)
     return canvas
 

@@ -1,18 +1,28 @@
+# Callbacks of train.py: checkpoints, metrics, match pictures, pre-emption, progress bar.
 model_checkpoint:
-  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  _target_: callbacks.checkpoint.MatchingCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
   filename: "epoch_{epoch:03d}"
-  monitor: val/loss             # metric that selects the best checkpoint
-  mode: min
+  monitor: val/auc@20           # metric that selects the best checkpoint (logged by matching_metrics)
+  mode: max
+  fallback_monitor: val/loss    # monitored instead when no matching_metrics callback runs (no poses)
+  fallback_mode: min
   save_last: true               # also keep last.ckpt (for resuming)
   save_top_k: 1
   auto_insert_metric_name: false
 matching_metrics:
   _target_: callbacks.matching_metrics.MatchingMetrics
   ransac_px: 1.0                # RANSAC threshold of the essential matrix, in pixels
-  output_dir: ${paths.output_dir}  # where metrics.json is written after test
+  output_dir: ${paths.output_dir}  # where metrics.json and test_pairs.csv are written after test
   model_name: ${hydra:runtime.choices.model}
   data_name: ${hydra:runtime.choices.data}
+match_visualizer:
+  _target_: callbacks.match_visualizer.MatchVisualizer
+  output_dir: ${paths.output_dir}/matches  # PNGs: val/epoch_<e>_pair_<i>.png, test/pair_<i>.png
+  num_val_pairs: 2              # first validation pairs drawn every epoch (0: none)
+  num_test_pairs: 4             # first test pairs drawn (0: none)
 preemption:
   _target_: callbacks.preemption.PreemptionCheckpoint
   dirpath: ${paths.output_dir}/checkpoints  # on SIGTERM, a checkpoint is saved here as last.ckpt
+rich_progress_bar:
+  _target_: lightning.pytorch.callbacks.RichProgressBar

@@ -5,3 +5,7 @@ sweep:
   subdir: ${hydra.job.num}_${hydra.runtime.choices.model}
 job:
   chdir: false
+callbacks:
+  comparison:                   # after a multirun: comparison.md/.csv and plots in hydra.sweep.dir
+    _target_: callbacks.comparison.ComparisonTable
+    title: null                 # heading of comparison.md
