@@ -138,3 +138,110 @@ def test_tum4seasons_labels_and_trains_fast_dev_run(four_seasons, tmp_path, capl
     assert temporal == [(2, 14), (3, 15)]
     assert [p["kind"] for p in index["pairs"]].count("stereo") == 1  # 0.25 share of 3 pairs
     assert index["summary"]["written"] == 3
+
+
+# Folder layout --------------------------------------------------------------------------------
+
+FOLDER_K = np.array([[300.0, 0, 160.0], [0, 300.0, 120.0], [0, 0, 1]])
+FOLDER_SIZE = (320, 240)
+
+
+class MovingBox:
+    """A textured 3 m x 2 m board 8 m ahead that slides 0.3 m to the right per frame."""
+
+    def __init__(self, T_world_cam0: np.ndarray, speed: float = 0.3):
+        self.board = PlaneWorld(T_world_cam0, distance=8.0, texel=0.02)
+        self.board.texture = cv2.resize(_texture(seed=3), (150, 100))
+        self.step = T_world_cam0[:3, 0] * speed
+
+    def render(self, K: np.ndarray, T_world_cam: np.ndarray, size: tuple[int, int],
+               frame: int) -> tuple[np.ndarray, np.ndarray]:
+        origin = self.board.origin
+        self.board.origin = origin + frame * self.step
+        image = self.board.render(K, T_world_cam, size)
+        texture = self.board.texture
+        self.board.texture = np.full_like(texture, 255)
+        mask = self.board.render(K, T_world_cam, size) > 127
+        self.board.texture, self.board.origin = texture, origin
+        return image, mask
+
+
+def _forward_poses(count: int, step: float = 0.15) -> np.ndarray:
+    poses = np.tile(np.eye(4), (count, 1, 1))
+    poses[:, 2, 3] = np.arange(count) * step
+    poses[:, 0, 3] = 0.02 * np.sin(np.arange(count))
+    return poses
+
+
+def render_stereo_sequence(poses: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                           baseline: float, moving: bool):
+    """Left, right images and instance maps (1 = the moving board) of a forward drive."""
+    world = PlaneWorld(poses[0])
+    box = MovingBox(poses[0]) if moving else None
+    frames = []
+    for k, pose in enumerate(poses):
+        T_right = pose.copy()
+        T_right[:3, 3] += pose[:3, :3] @ np.array([baseline, 0, 0])
+        views, instance = [], np.zeros(size[::-1], np.uint16)
+        for side, T in enumerate((pose, T_right)):
+            image = world.render(K, T, size)
+            if box is not None:
+                board, mask = box.render(K, T, size, k)
+                image = np.where(mask, board, image)
+                if side == 0:
+                    instance[mask] = 1
+            views.append(image)
+        frames.append((views[0], views[1], instance))
+    return frames
+
+
+def make_folder_sequence(folder: Path, num_frames: int = 10, moving: bool = False,
+                         masks: bool = False, one_column_times: bool = False) -> Path:
+    from dg_plugin.io.calib import write_folder_calib
+    from dg_plugin.io.poses import write_tum
+
+    poses = _forward_poses(num_frames)
+    times = 100.0 + 0.1 * np.arange(num_frames)
+    for k, (left, right, instance) in enumerate(
+            render_stereo_sequence(poses, FOLDER_K, FOLDER_SIZE, 0.2, moving)):
+        _write_png(folder / "images" / "left" / f"{k:04d}.png", left)
+        _write_png(folder / "images" / "right" / f"{k:04d}.png", right)
+        if masks:
+            _write_png(folder / "masks" / f"{k:04d}.png", instance)
+    lines = [f"{t:.6f}" if one_column_times else f"{k:04d} {t:.6f}" for k, t in enumerate(times)]
+    (folder / "times.txt").write_text("\n".join(lines) + "\n")
+    # The trajectory runs at its own clock, 1 ms off the images (matched within 5 ms).
+    write_tum(folder / "trajectory.txt", times + 0.001, poses)
+    write_folder_calib(folder / "calib.yaml", FOLDER_K, 0.2)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def folder_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("folder")
+    make_folder_sequence(root / "drive_a", one_column_times=True)
+    make_folder_sequence(root / "drive_b", moving=True, masks=True)
+    return root
+
+
+def test_folder_labels_and_trains_and_masks_exclude_the_moving_board(folder_root, tmp_path):
+    metrics = _train(["data=folder", f"data.root={folder_root}", "data.stride=4",
+                      "data.val_sequences=[drive_b]", "data.test_sequences=[drive_b]"], tmp_path)
+    assert np.isfinite(metrics["train/loss"])
+    labels = tmp_path / "cache" / "folder" / "labels"
+    index_a = json.loads(next((labels / "drive_a").rglob("pairs.json")).read_text())
+    index_b = json.loads(next((labels / "drive_b").rglob("pairs.json")).read_text())
+    assert index_a["masks"] is False and index_b["masks"] is True
+    from dg_plugin.labels import load_pair_arrays
+
+    moved = []
+    for path in sorted((labels / "drive_b").rglob("temporal_*.npz")):
+        pair = load_pair_arrays(path)
+        on_board = pair["instance0"] == 1
+        moved.append(bool(pair["instance_moving"][pair["instance_ids"] == 1].all()))
+        # Keypoints on the sliding board are moving and never matched.
+        assert (pair["moving0"] == on_board).all()
+        assert (pair["gt_matches0"][on_board] < 0).all()
+        # Static background keypoints do get matches.
+        assert (pair["gt_matches0"][~on_board] >= 0).sum() > 10
+    assert moved and all(moved)

@@ -384,3 +384,36 @@ def match_timestamps(query: Sequence[float], reference: Sequence[float],
     index = order[nearer]
     index[np.abs(reference[index] - query) > tolerance] = -1
     return index.astype(np.int64)
+
+
+def read_folder_times(path: str | Path) -> tuple[list[str] | None, np.ndarray]:
+    """``times.txt`` of the folder layout: ``<image stem> <t_sec>`` per line, or one ``t_sec``
+    per line for the images in sorted order (``#`` comments skipped).
+
+    Returns:
+        The stems (None for the one-column form) and ``(N,)`` float64 seconds.
+    """
+    path, lines = _lines(path)
+    stems: list[str] = []
+    times: list[float] = []
+    columns = None
+    for number, line in enumerate(lines, 1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        fields = text.replace(",", " ").split()
+        if columns is None:
+            columns = len(fields)
+        if len(fields) != columns or columns not in (1, 2):
+            raise _error(path, number, "expected '<image stem> <t_sec>' or '<t_sec>' on every "
+                                       "line (the same form throughout)", line)
+        (t,) = _floats(path, number, fields[-1:], line, "a timestamp in seconds")
+        if times and t < times[-1]:
+            raise _error(path, number, f"timestamps must not decrease ({t} after {times[-1]})",
+                         line)
+        if columns == 2:
+            stems.append(fields[0])
+        times.append(t)
+    if not times:
+        raise ValueError(f"{path} lists no timestamps")
+    return (stems if columns == 2 else None), np.asarray(times, np.float64)
