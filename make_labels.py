@@ -35,7 +35,8 @@ log = logging.getLogger(__name__)
 
 REPORT_KEYS = ("data", "num_sequences", "num_pairs", "pairs_by_split", "pairs_by_kind",
                "generation_s", "evaluation_s", "quality")
-_KEEP = ("gt_matches0", "gt_matches1", "moving0", "moving1", "instance_ids", "instance_moving")
+_KEEP = ("gt_matches0", "gt_matches1", "moving0", "moving1", "instance_ids", "instance_moving",
+         "instance_chamfer")
 
 
 def quality_report(items: Iterable[Any], features_fn: Callable[..., Mapping[str, Any]],

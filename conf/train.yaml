@@ -1,7 +1,7 @@
 # Entry config of train.py: `python train.py model=<name> data=<name> [key=value ...]`.
 defaults:
   - _self_
-  - data: points          # dataset: conf/data/<name>.yaml
+  - data: street          # dataset: conf/data/<name>.yaml (street renders + labels; points is in-memory)
   - model: dynamicglue_cpu  # matcher: conf/model/<name>.yaml (dynamicglue = paper size)
   - features: sift        # keypoints + descriptors of image datasets: conf/features/<name>.yaml
   - callbacks: default

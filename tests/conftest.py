@@ -36,7 +36,12 @@ def small_model_overrides(name: str) -> list[str]:
 
 
 def compose_train(overrides: list[str], output_dir: Path) -> DictConfig:
-    """Compose conf/train.yaml like ``python train.py <overrides>``, writing into output_dir."""
+    """Compose conf/train.yaml like ``python train.py <overrides>``, writing into output_dir;
+    ``data=points`` unless the overrides pick ``data=`` or an ``experiment=``."""
+    # Tests were written against the small in-memory points data; the default of train.yaml
+    # (street) renders and labels images, so a test only gets it by asking for it.
+    if not any(o.lstrip("+~").startswith(("data=", "experiment=")) for o in overrides):
+        overrides = ["data=points", *overrides]
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose(config_name="train", overrides=overrides, return_hydra_config=True)

@@ -2,13 +2,13 @@
 # The first run renders, extracts features and labels into paths.cache_dir: this default
 # (8 sequences x 20 frames at 640x320, 448 pairs: 280 train / 56 val / 112 test) took 135 s on
 # 2 shared CPU cores (render 59 s, pair selection 18 s, labels 58 s); later runs reuse the cache.
-# Features follow the `features` group: SIFT (the default) gives 128-d descriptors, so
-# DynamicGlue needs `model.matcher_conf.input_dim=128` (a projection to descriptor_dim):
-#   python train.py data=street model.matcher_conf.input_dim=128
+# The default data of train.py / `make train`. Features follow the `features` group: SIFT (the
+# default) gives 128-d descriptors; the models' input_dim reads `descriptor_dim` below.
 # `python make_labels.py data=street` also writes a label-quality report (GT vs SGBM depth).
 _target_: datamodules.street.StreetDataModule
 cache_dir: ${paths.cache_dir}   # rendered sequences, features and labels are cached here
 features: ${features}           # the extractor config (conf/features/<name>.yaml)
+descriptor_dim: ${features.descriptor_dim}  # descriptor size; the models' input_dim follows it
 num_train_sequences: 5          # training sequences (scene seeds seed + i)
 num_val_sequences: 1            # validation sequences (seeds seed + 100000 + i)
 num_test_sequences: 2           # test sequences (seeds seed + 200000 + i)

@@ -4,3 +4,4 @@ name: superpoint        # extractor: sift | superpoint
 max_keypoints: 1024     # strongest keypoints kept per image
 weights: ${paths.root_dir}/weights/superpoint_v1.pth  # local .pth / .safetensors (required)
 device: cpu             # where the network runs: cpu | cuda
+descriptor_dim: 256     # descriptor size (fixed by the extractor); models read it via data.descriptor_dim

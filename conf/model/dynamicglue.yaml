@@ -3,7 +3,7 @@ _target_: dg_plugin.lit_module.MatcherModule
 matcher: dynamicglue            # zoo name (dg_plugin.registry)
 matcher_conf:
   descriptor_dim: 256           # width of the node embeddings
-  input_dim: null               # descriptor size of the data if it differs (adds a projection)
+  input_dim: ${data.descriptor_dim}  # descriptor size of the data (128 SIFT, 256 points); a projection when != descriptor_dim
   n_layers: 9                   # number of (self, cross) layer pairs
   num_heads: 4                  # attention heads per TransformerConv
   k_self: 10                    # self-edges: nearest keypoints in the same image

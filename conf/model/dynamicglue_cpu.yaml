@@ -8,7 +8,7 @@ defaults:
 
 matcher_conf:
   descriptor_dim: 128           # node embedding width (paper: 256)
-  input_dim: 256                # descriptor size of the data: 256 for points, 128 for SIFT
+  input_dim: ${data.descriptor_dim}  # descriptor size of the data (128 SIFT, 256 points); a projection when != descriptor_dim
   n_layers: 5                   # (self, cross) layer pairs (paper: 9)
 optimizer:
   lr: 1.0e-3                    # paper: 1e-4 with batch 32 for far longer runs

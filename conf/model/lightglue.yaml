@@ -3,7 +3,7 @@ _target_: dg_plugin.lit_module.MatcherModule
 matcher: lightglue              # zoo name (dg_plugin.registry)
 matcher_conf:
   descriptor_dim: 256           # width of the embeddings (published: 256)
-  input_dim: 256                # descriptor size of the data (a projection when != descriptor_dim)
+  input_dim: ${data.descriptor_dim}  # descriptor size of the data (128 SIFT, 256 points); a projection when != descriptor_dim
   n_layers: 9                   # number of (self, cross) layers, each with an assignment head
   num_heads: 4                  # attention heads
   filter_threshold: 0.1         # minimum assignment probability of a match

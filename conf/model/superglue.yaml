@@ -3,7 +3,7 @@ _target_: dg_plugin.lit_module.MatcherModule
 matcher: superglue              # zoo name (dg_plugin.registry)
 matcher_conf:
   descriptor_dim: 256           # width of the embeddings (published: 256)
-  input_dim: 256                # descriptor size of the data (a projection when != descriptor_dim)
+  input_dim: ${data.descriptor_dim}  # descriptor size of the data (128 SIFT, 256 points); a projection when != descriptor_dim
   keypoint_encoder: [32, 64, 128, 256]  # hidden widths of the keypoint MLP (x, y, score) -> descriptor_dim
   # message-passing layers in order (published: self, cross, 9 times)
   gnn_layers: [self, cross, self, cross, self, cross, self, cross, self, cross, self, cross, self, cross, self, cross, self, cross]

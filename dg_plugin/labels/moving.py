@@ -3,14 +3,25 @@
 For every instance id seen in both frames, its mask pixels (eroded by ``erosion_px`` so that
 stereo depth bleeding across the object's outline does not drag background points in) are
 lifted with the frame's depth and moved to world coordinates with the frame's pose. The
-symmetric mean nearest-neighbour distance between the two clouds,
+paper's test is the symmetric mean nearest-neighbour distance between the two clouds,
 
     d(P, Q) = 1/2 (mean_p min_q |p - q| + mean_q min_p |q - p|),
 
-is the instance's Chamfer distance; above ``threshold`` metres it moved. A parked object gives
-a small distance (partial views and depth noise only), a moving one roughly its displacement
-minus the overlap of its surface with itself, so the threshold must sit below the smallest
-displacement worth detecting (see :class:`MovingConfig`).
+above a threshold (5 m there, for pairs seconds apart). Measured on the street data (see
+``docs/street.md``), three refinements keep that method but make it work for pairs 0.2-0.6 s
+apart, where pedestrians move 0.1-1 m and cars slide along their own length:
+
+- **co-visible parts only:** a point of P enters the sum only if the static hypothesis puts it
+  inside the other image and not behind something else there. A parked car seen from two
+  viewpoints shows different faces; without this, the faces seen once look like motion.
+- **a percentile instead of the mean** (``percentile``, default the 75th): a car moving along
+  its length moves only its ends away from the other cloud; the mean dilutes them with the
+  sliding sides, the 75th percentile keeps them, and still ignores stray depth outliers.
+- **a decision range** (``max_depth``): stereo depth error grows as ``z^2 / (f b)`` (1.7 m per
+  pixel of disparity at 45 m with f = 400 px, b = 0.3 m), so beyond ``max_depth`` the instance
+  is *undecided* (its keypoints unlabelled) instead of guessed.
+
+``percentile=None, covisible=False, max_depth=None, threshold=5.0`` is the paper's test.
 """
 
 from __future__ import annotations
@@ -20,34 +31,81 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from dg_plugin.labels.projection import lift, transform_points
+from dg_plugin.labels.projection import lift, project, sample_map, transform_points
 
 
 @dataclass(frozen=True)
 class MovingConfig:
     """Attributes:
-        threshold: Chamfer distance (metres) above which an instance moved. The paper uses 5 m
-            for pairs several seconds apart; on the test streets (cars moving 2 m and more
-            between the two frames, parked ones at 0.1-0.3 m with SGBM depth) 1 m separates
-            them, which is the default here.
-        min_points: instances with fewer valid depth points in either frame are *undecided*.
+        threshold: distance (metres) above which an instance moved (paper: 5 m for pairs
+            seconds apart). 0.25 m is the sweep's balance point on the default street data
+            with SGBM depth (``docs/street.md``).
+        percentile: per-direction statistic of the nearest-neighbour distances: a percentile
+            (50 = median) or None for the mean (the paper's Chamfer distance).
+        covisible: use only points that the static hypothesis puts in view of the other frame.
+        max_depth: instances whose median depth exceeds this (metres, either frame) are
+            undecided; None decides at any range.
+        min_points: instances with fewer (co-visible) depth points in either frame are
+            undecided.
         max_points: clouds are subsampled (deterministically, evenly) to this many points.
         erosion_px: the instance mask is eroded by this many pixels before lifting.
+        occlusion_tolerance: relative depth margin of the co-visibility test.
     """
 
-    threshold: float = 1.0
+    threshold: float = 0.25
+    percentile: float | None = 75.0
+    covisible: bool = True
+    max_depth: float | None = 20.0
     min_points: int = 30
     max_points: int = 2000
     erosion_px: int = 2
+    occlusion_tolerance: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.percentile is not None and not 0.0 <= self.percentile <= 100.0:
+            raise ValueError(f"MovingConfig.percentile must be in [0, 100] or None, got "
+                             f"{self.percentile}")
+        if self.threshold <= 0:
+            raise ValueError(f"MovingConfig.threshold must be positive, got {self.threshold}")
 
 
-def chamfer_distance(points0: np.ndarray, points1: np.ndarray) -> float:
-    """Symmetric mean nearest-neighbour distance between ``(N, 3)`` and ``(M, 3)`` clouds."""
+def _statistic(distances: np.ndarray, percentile: float | None) -> float:
+    if percentile is None:
+        return float(distances.mean())
+    return float(np.percentile(distances, percentile))
+
+
+def chamfer_distance(points0: np.ndarray, points1: np.ndarray,
+                     percentile: float | None = None) -> float:
+    """Symmetric nearest-neighbour distance between ``(N, 3)`` and ``(M, 3)`` clouds: the mean
+    of the two directions' means (the Chamfer distance) or of their ``percentile``."""
     if len(points0) == 0 or len(points1) == 0:
         raise ValueError("chamfer_distance needs two non-empty point clouds")
     d01, _ = cKDTree(points1).query(points0)
     d10, _ = cKDTree(points0).query(points1)
-    return 0.5 * (float(d01.mean()) + float(d10.mean()))
+    return 0.5 * (_statistic(d01, percentile) + _statistic(d10, percentile))
+
+
+def covisible_points(points: np.ndarray, instance_id: int, T_world_cam_other: np.ndarray,
+                     K: np.ndarray, depth_other: np.ndarray, instance_other: np.ndarray,
+                     occlusion_tolerance: float = 0.1) -> np.ndarray:
+    """``(P,)`` bool: world ``points`` of an instance that, if nothing moved, land inside the
+    other image and are not hidden there by something else (a nearer pixel of another
+    instance or of the static world; the instance's own pixels never hide it, since those are
+    what a motion would change)."""
+    height, width = depth_other.shape
+    pixels, z = project(K, transform_points(np.linalg.inv(T_world_cam_other), points))
+    with np.errstate(invalid="ignore"):
+        inside = (z > 0) & (pixels[:, 0] >= 0) & (pixels[:, 0] <= width - 1) & \
+            (pixels[:, 1] >= 0) & (pixels[:, 1] <= height - 1)
+    index = np.flatnonzero(inside)
+    if len(index):
+        seen = sample_map(depth_other, pixels[index], "nearest")
+        owner = sample_map(instance_other.astype(np.float64), pixels[index], "nearest", fill=0)
+        with np.errstate(invalid="ignore"):
+            hidden = (z[index] > seen * (1.0 + occlusion_tolerance)) & (owner != instance_id)
+        inside[index[hidden]] = False
+    return inside
 
 
 def instance_cloud(instance: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
@@ -76,7 +134,7 @@ class MovingResult:
     instance_ids: np.ndarray  # (I,) int64, sorted
     chamfer: np.ndarray  # (I,) float64
     moving: np.ndarray  # (I,) bool
-    undecided: np.ndarray  # (I,) bool: seen in both frames but too few depth points
+    undecided: np.ndarray  # (I,) bool: in both frames, too few depth points or too far
     only_in0: np.ndarray  # (I,) bool: absent from frame 1's mask
     only_in1: np.ndarray  # (I,) bool: absent from frame 0's mask
 
@@ -84,7 +142,8 @@ class MovingResult:
 def detect_moving_instances(instance0: np.ndarray, depth0: np.ndarray, T_world_cam0: np.ndarray,
                             instance1: np.ndarray, depth1: np.ndarray, T_world_cam1: np.ndarray,
                             K: np.ndarray, config: MovingConfig = MovingConfig()) -> MovingResult:
-    """Chamfer test of every instance in two frames (``(H, W)`` masks, 0 = background)."""
+    """Chamfer test of every instance in two frames (``(H, W)`` masks, 0 = background; depth
+    ``(H, W)`` metres, NaN = none; camera-to-world poses)."""
     ids0 = set(np.unique(instance0[instance0 > 0]).tolist())
     ids1 = set(np.unique(instance1[instance1 > 0]).tolist())
     ids = np.array(sorted(ids0 | ids1), dtype=np.int64)
@@ -98,7 +157,24 @@ def detect_moving_instances(instance0: np.ndarray, depth0: np.ndarray, T_world_c
         if min(len(cloud0), len(cloud1)) < config.min_points:
             undecided[k] = True
             continue
-        chamfer[k] = chamfer_distance(cloud0, cloud1)
+        if config.max_depth is not None:
+            depths = [np.median(transform_points(np.linalg.inv(pose), cloud)[:, 2])
+                      for pose, cloud in ((T_world_cam0, cloud0), (T_world_cam1, cloud1))]
+            if max(depths) > config.max_depth:
+                undecided[k] = True
+                continue
+        d01, _ = cKDTree(cloud1).query(cloud0)
+        d10, _ = cKDTree(cloud0).query(cloud1)
+        if config.covisible:
+            d01 = d01[covisible_points(cloud0, instance_id, T_world_cam1, K, depth1, instance1,
+                                       config.occlusion_tolerance)]
+            d10 = d10[covisible_points(cloud1, instance_id, T_world_cam0, K, depth0, instance0,
+                                       config.occlusion_tolerance)]
+            if min(len(d01), len(d10)) < config.min_points:
+                undecided[k] = True
+                continue
+        chamfer[k] = 0.5 * (_statistic(d01, config.percentile) +
+                            _statistic(d10, config.percentile))
     with np.errstate(invalid="ignore"):
         moving = chamfer > config.threshold
     return MovingResult(

@@ -39,7 +39,7 @@ from dg_plugin.labels.moving import MovingConfig, detect_moving_instances
 from dg_plugin.labels.pairs import Pair
 from dg_plugin.labels.projection import INTERPOLATIONS, exclude_keypoints, project_labels, \
     sample_map
-from dg_plugin.labels.protocol import instance_is_moving, valid_pose
+from dg_plugin.labels.protocol import instance_is_moving, instance_moved, valid_pose
 
 FeaturesFn = Callable[[np.ndarray], Mapping[str, Any]]
 
@@ -49,7 +49,7 @@ NPZ_KEYS = (
     "scores0", "scores1",  # (N,) float32 detector scores
     "gt_matches0", "gt_matches1",  # (N,) int64: partner, -1 non-matchable, -2 unlabelled
     "moving0", "moving1",  # (N,) bool: on an instance the Chamfer test found moving
-    "moving_gt0", "moving_gt1",  # (N,) bool: renderer truth (is_moving and Δt != 0)
+    "moving_gt0", "moving_gt1",  # (N,) bool: renderer truth, moved > MIN_TRUE_MOTION in the pair
     "has_moving_gt",  # () bool: the moving_gt arrays come from truth (else all False)
     "instance0", "instance1",  # (N,) int32 instance id under the keypoint, 0 static, -1 unknown
     "K0", "K1",  # (3, 3) float64
@@ -225,12 +225,13 @@ def compute_pair_labels(seq: Any, pair: Pair, features_fn: FeaturesFn,
         gt0, gt1 = exclude_keypoints(gt0, gt1, np.isin(instance0, ids[undecided]),
                                      np.isin(instance1, ids[undecided]), -2)
 
-    truth = instance_is_moving(seq)
-    has_moving_gt = truth is not None and (stereo or instance_map1 is not None) and \
-        instance_map0 is not None
+    truth = None if stereo else instance_moved(seq, frame0, frame1)
+    has_moving_gt = instance_map0 is not None and (
+        (stereo and instance_is_moving(seq) is not None) or
+        (truth is not None and instance_map1 is not None))
     moving_gt0, moving_gt1 = np.zeros(len(kp0), bool), np.zeros(len(kp1), bool)
     if has_moving_gt and not stereo and t1 != t0:
-        truly_moving = [k for k, is_moving in truth.items() if is_moving]
+        truly_moving = [k for k, moved in truth.items() if moved]
         moving_gt0, moving_gt1 = np.isin(instance0, truly_moving), np.isin(instance1,
                                                                            truly_moving)
 

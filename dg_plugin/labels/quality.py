@@ -20,7 +20,7 @@ from dg_plugin.labels.pairs import Pair
 from dg_plugin.labels.pipeline import FeaturesFn, FrameCache, LabelConfig, compute_pair_labels, \
     stereo_transform
 from dg_plugin.labels.projection import exclude_keypoints, project_labels, sample_map
-from dg_plugin.labels.protocol import instance_is_moving, valid_pose
+from dg_plugin.labels.protocol import instance_moved, valid_pose
 
 TRUTH_OCCLUSION_TOLERANCE = 0.05
 """Relative depth margin of the occlusion test on exact depth (pixel-centre vs sub-pixel z)."""
@@ -46,8 +46,9 @@ def reference_labels(seq: Any, pair: Pair, keypoints0: np.ndarray, keypoints1: n
 
     Returns:
         ``gt_matches0/1``, ``moving_gt0/1`` (per keypoint), ``instance_ids`` and
-        ``instance_moving_gt`` (instances in both frames' masks, truly moving and ``Δt != 0``),
-        or None when a pose is missing.
+        ``instance_moving_gt`` (instances in both frames' masks that moved more than
+        :data:`~dg_plugin.labels.protocol.MIN_TRUE_MOTION` between the two frames), or None when
+        a pose is missing.
     """
     K = np.asarray(seq.K, dtype=np.float64)
     size = tuple(int(v) for v in seq.image_size)
@@ -55,15 +56,15 @@ def reference_labels(seq: Any, pair: Pair, keypoints0: np.ndarray, keypoints1: n
     keypoints0 = np.asarray(keypoints0, np.float64).reshape(-1, 2)
     keypoints1 = np.asarray(keypoints1, np.float64).reshape(-1, 2)
     depth0 = sanitize_depth(frame0.depth)
-    truth = instance_is_moving(seq) or {}
     stereo = pair.kind == "stereo"
+    truth = {} if stereo else (instance_moved(seq, frame0, frame1) or {})
     if stereo:
         depth1 = warp_depth_left_to_right(depth0, float(K[0, 0]), float(seq.baseline))
         T_0to1 = stereo_transform(seq.baseline)
         transforms0 = transforms1 = None
         instance0 = sample_map(frame0.instance, keypoints0, fill=0).astype(np.int64)
         instance1 = np.zeros(len(keypoints1), np.int64)
-        ids = np.unique(frame0.instance[frame0.instance > 0]).astype(np.int64)
+        ids = np.zeros(0, np.int64)  # Δt = 0: no instance can move, none is tested
     else:
         pose0, pose1 = valid_pose(frame0), valid_pose(frame1)
         if pose0 is None or pose1 is None:
@@ -84,8 +85,7 @@ def reference_labels(seq: Any, pair: Pair, keypoints0: np.ndarray, keypoints1: n
     gt0, gt1 = project_labels(keypoints0, keypoints1, depth0, depth1, K, K, T_0to1, size, size,
                               config.match_px, config.match_px, "nearest",
                               TRUTH_OCCLUSION_TOLERANCE, transforms0, transforms1)
-    dynamic = not stereo and float(frame1.timestamp) != float(frame0.timestamp)
-    truly_moving = [k for k, is_moving in truth.items() if is_moving] if dynamic else []
+    truly_moving = [k for k, moved in truth.items() if moved]
     moving_gt0, moving_gt1 = np.isin(instance0, truly_moving), np.isin(instance1, truly_moving)
     gt0, gt1 = exclude_keypoints(gt0, gt1, moving_gt0, moving_gt1, -1)
     return {"gt_matches0": gt0, "gt_matches1": gt1, "moving_gt0": moving_gt0,
@@ -111,8 +111,11 @@ def label_quality(labels: Sequence[Mapping[str, Any]], truths: Sequence[Mapping[
         ``match_precision`` (label matches that are true matches), ``match_recall`` (true matches
         found), ``nonmatchable_precision`` (-1 labels that are truly non-matchable, both images),
         ``nonmatchable_recall``, ``unlabelled_share``, keypoint-level ``moving_precision`` /
-        ``moving_recall``, instance-level ``moving_instance_precision`` / ``_recall`` (None where
-        the denominator is 0) and the raw counts.
+        ``moving_recall``, instance-level ``moving_instance_precision`` / ``_recall`` over the
+        instances the Chamfer test decided (in both masks, enough depth, within range),
+        ``moving_instance_recall_all`` over every instance in both masks (undecided ones count
+        as missed), ``instance_decided_share`` (None where the denominator is 0) and the raw
+        counts.
     """
     if len(labels) != len(truths):
         raise ValueError(f"{len(labels)} label pairs but {len(truths)} truth pairs")
@@ -120,7 +123,8 @@ def label_quality(labels: Sequence[Mapping[str, Any]], truths: Sequence[Mapping[
                             "label_nonmatchable", "true_nonmatchable", "correct_nonmatchable",
                             "keypoints", "unlabelled", "moving_predicted", "moving_true",
                             "moving_correct", "instances_predicted", "instances_true",
-                            "instances_correct"), 0)
+                            "instances_correct", "instances", "instances_decided",
+                            "instances_true_decided"), 0)
     for label, truth in zip(labels, truths):
         l0, t0 = np.asarray(label["gt_matches0"]), np.asarray(truth["gt_matches0"])
         counts["label_matches"] += int((l0 >= 0).sum())
@@ -140,13 +144,18 @@ def label_quality(labels: Sequence[Mapping[str, Any]], truths: Sequence[Mapping[
             counts["moving_true"] += int(true.sum())
             counts["moving_correct"] += int((pred & true).sum())
         if "instance_moving_gt" in truth:
-            true_ids = set(np.asarray(truth["instance_ids"])[
-                np.asarray(truth["instance_moving_gt"], bool)].tolist())
-            pred_ids = set(np.asarray(label.get("instance_ids", []))[
-                np.asarray(label.get("instance_moving", []), bool)].tolist())
+            truth_ids = np.asarray(truth["instance_ids"])
+            true_ids = set(truth_ids[np.asarray(truth["instance_moving_gt"], bool)].tolist())
+            label_ids = np.asarray(label.get("instance_ids", []))
+            pred_ids = set(label_ids[np.asarray(label.get("instance_moving", []), bool)].tolist())
+            chamfer = np.asarray(label.get("instance_chamfer", np.full(len(label_ids), 0.0)))
+            decided = set(label_ids[np.isfinite(chamfer)].tolist()) & set(truth_ids.tolist())
             counts["instances_predicted"] += len(pred_ids)
             counts["instances_true"] += len(true_ids)
             counts["instances_correct"] += len(pred_ids & true_ids)
+            counts["instances"] += len(truth_ids)
+            counts["instances_decided"] += len(decided)
+            counts["instances_true_decided"] += len(true_ids & decided)
     c = counts
     return {
         "num_pairs": len(labels),
@@ -158,7 +167,9 @@ def label_quality(labels: Sequence[Mapping[str, Any]], truths: Sequence[Mapping[
         "moving_precision": _ratio(c["moving_correct"], c["moving_predicted"]),
         "moving_recall": _ratio(c["moving_correct"], c["moving_true"]),
         "moving_instance_precision": _ratio(c["instances_correct"], c["instances_predicted"]),
-        "moving_instance_recall": _ratio(c["instances_correct"], c["instances_true"]),
+        "moving_instance_recall": _ratio(c["instances_correct"], c["instances_true_decided"]),
+        "moving_instance_recall_all": _ratio(c["instances_correct"], c["instances_true"]),
+        "instance_decided_share": _ratio(c["instances_decided"], c["instances"]),
         "counts": counts,
     }
 
