@@ -30,6 +30,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.profiler import record_function
 from torch_geometric.nn import PairNorm, TransformerConv
 
 from dg_plugin.batching import pair_slices
@@ -77,8 +78,12 @@ def log_assignment_matrix(scores: Tensor, logits0: Tensor, logits1: Tensor) -> T
     """
     n, m = scores.shape
     out = scores.new_zeros(n + 1, m + 1)
-    out[:n, :m] = (F.logsigmoid(logits0)[:, None] + F.logsigmoid(logits1)[None, :]
-                   + scores.log_softmax(dim=1) + scores.log_softmax(dim=0))
+    # log_softmax_j(S)_ij = S_ij - logsumexp_j S_ij: with the two logsumexp vectors the
+    # (N, M) block is one broadcast sum plus 2 S, instead of two (N, M) log-softmaxes and
+    # three (N, M) additions (this block is O(N M), the largest of the model's tensors).
+    row_terms = F.logsigmoid(logits0) - scores.logsumexp(dim=1)  # (N,)
+    col_terms = F.logsigmoid(logits1) - scores.logsumexp(dim=0)  # (M,)
+    out[:n, :m] = (row_terms[:, None] + col_terms[None, :]).add_(scores, alpha=2.0)
     out[:n, m] = F.logsigmoid(-logits0)
     out[n, :m] = F.logsigmoid(-logits1)
     return out
@@ -162,11 +167,13 @@ class DynamicGlue(Matcher):
             reference). ``"fast"``: :mod:`dg_plugin.models.sparse_attention` (the same function
             and weights as dense ``(N, k)`` neighbour tables), an error when a graph is not
             regular. ``"auto"``: the fast path where every node has the same number of
-            incoming edges of a type, PyG otherwise.
+            incoming edges of a type, PyG otherwise. ``"compiled"``: ``"auto"`` with the
+            inference layers run through ``torch.compile`` (needs a C++ compiler on CPU; the
+            first call compiles for tens of seconds; training steps run the eager fast path).
     """
 
     trainable = True
-    FAST_PATHS = ("auto", "pyg", "fast")
+    FAST_PATHS = ("auto", "pyg", "fast", "compiled")
 
     def __init__(self, *, descriptor_dim: int = 256, input_dim: int | None = None,
                  n_layers: int = 9, num_heads: int = 4, k_self: int = 10, k_cross: int = 10,
@@ -297,12 +304,14 @@ class DynamicGlue(Matcher):
                              f"keypoints than k is not. Use fast_path='auto'")
         return table
 
-    @staticmethod
-    def _attend(conv: TransformerConv, x: Tensor, edge_index: Tensor,
+    def _attend(self, conv: TransformerConv, x: Tensor, edge_index: Tensor,
                 table: sparse_attention.NeighbourTable | None,
-                edge_attr: Tensor | None = None) -> Tensor:
+                edge_attr: Tensor | None = None,
+                workspace: sparse_attention.Workspace | None = None) -> Tensor:
         if table is not None and sparse_attention.supports(conv, edge_attr):
-            return sparse_attention.transformer_conv(conv, x, table, edge_attr)
+            return sparse_attention.transformer_conv(conv, x, table, edge_attr,
+                                                     workspace=workspace,
+                                                     compiled=self.fast_path == "compiled")
         return conv(x, edge_index, edge_attr)
 
     def match(self, data: dict[str, Any]) -> dict[str, Any]:
@@ -330,10 +339,14 @@ class DynamicGlue(Matcher):
         time_difference = ((t1 - t0) if self.use_time else torch.zeros_like(t0)).to(dtype)
 
         batch = torch.cat([data["batch0"], data["batch1"]]).to(keypoints0.device)
-        self_edges = torch.cat([self_knn_edges(keypoints0, ptr0, self.k_self),
-                                self_knn_edges(keypoints1, ptr1, self.k_self) + num_nodes0], 1)
-        cross_edges, cross_attr = self._cross_graph(descriptors0, descriptors1, points0, points1,
-                                                    ptr0, ptr1, time_difference)
+        # record_function scopes name the stages in torch.profiler traces (bench/profile.py).
+        with record_function("dynamicglue.self_graph"):
+            self_edges = torch.cat([self_knn_edges(keypoints0, ptr0, self.k_self),
+                                    self_knn_edges(keypoints1, ptr1, self.k_self) + num_nodes0],
+                                   1)
+        with record_function("dynamicglue.cross_graph"):
+            cross_edges, cross_attr = self._cross_graph(descriptors0, descriptors1, points0,
+                                                        points1, ptr0, ptr1, time_difference)
 
         x = torch.cat([self.input_projection(descriptors0), self.input_projection(descriptors1)])
         if x.shape[0] > 0:
@@ -342,18 +355,22 @@ class DynamicGlue(Matcher):
             cross_table = self._neighbour_table(cross_edges, num_nodes, "cross")
             # cross_attr is None without edge features (edge_dim=None).
             edge_input = None if cross_attr is None else scale_edge_features(cross_attr)
+            workspace = sparse_attention.Workspace()  # the fast path's buffers, for all layers
             for layer in range(self.n_layers):
                 if self.iterative and layer > 0:
-                    cross_edges, cross_attr = self._cross_graph(
-                        x[:num_nodes0], x[num_nodes0:], points0, points1, ptr0, ptr1,
-                        time_difference)
+                    with record_function("dynamicglue.cross_graph"):
+                        cross_edges, cross_attr = self._cross_graph(
+                            x[:num_nodes0], x[num_nodes0:], points0, points1, ptr0, ptr1,
+                            time_difference)
                     cross_table = self._neighbour_table(cross_edges, num_nodes, "cross")
                     edge_input = None if cross_attr is None else scale_edge_features(cross_attr)
-                message = self._attend(self.self_layers[layer], x, self_edges, self_table)
-                x = self._update(x, message, batch, num_pairs)
-                message = self._attend(self.cross_layers[layer], x, cross_edges, cross_table,
-                                       edge_input)
-                x = self._update(x, message, batch, num_pairs)
+                with record_function("dynamicglue.layers"):
+                    message = self._attend(self.self_layers[layer], x, self_edges, self_table,
+                                           workspace=workspace)
+                    x = self._update(x, message, batch, num_pairs)
+                    message = self._attend(self.cross_layers[layer], x, cross_edges,
+                                           cross_table, edge_input, workspace=workspace)
+                    x = self._update(x, message, batch, num_pairs)
         nodes0, nodes1 = x[:num_nodes0], x[num_nodes0:]
 
         outputs: dict[str, list[Tensor]] = {key: [] for key in (
@@ -361,9 +378,10 @@ class DynamicGlue(Matcher):
             "matchability1")}
         log_assignment = []
         for pair0, pair1 in zip(slices0, slices1):
-            pair_assignment, logits0, logits1 = self.head(nodes0[pair0], nodes1[pair1])
+            with record_function("dynamicglue.head"):
+                pair_assignment, logits0, logits1 = self.head(nodes0[pair0], nodes1[pair1])
+                matches = mutual_matches(pair_assignment[:-1, :-1], self.filter_threshold)
             log_assignment.append(pair_assignment)
-            matches = mutual_matches(pair_assignment[:-1, :-1], self.filter_threshold)
             for key, value in zip(("matches0", "matches1", "matching_scores0",
                                    "matching_scores1"), matches):
                 outputs[key].append(value)

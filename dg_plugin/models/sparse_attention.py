@@ -1,38 +1,48 @@
 """A dense-neighbour fast path for PyG's ``TransformerConv`` on regular graphs.
 
 In DynamicGlue's kNN graphs every node receives exactly ``k`` edges of each type, so the edge list
-can be held as a ``(N, k)`` table of source nodes and the attention computed with batched matrix
-products instead of PyG's per-edge gather / scatter. With ``W_q, W_k, W_v, W_e`` the weights of
-``lin_query``, ``lin_key``, ``lin_value`` (biases ``b_q, b_k, b_v``) and ``lin_edge``, head ``h``
-of ``TransformerConv`` (``concat=True``, ``beta=False``, ``root_weight=True``, dropout off) is::
+can be held as a ``(N, k)`` table of source nodes and the attention computed on dense
+``(N, k, .)`` blocks instead of PyG's per-edge gather / scatter-softmax. With ``W_q, W_k, W_v,
+W_e, W_s`` the weights of ``lin_query``, ``lin_key``, ``lin_value``, ``lin_edge`` and
+``lin_skip`` (biases ``b_.``), head ``h`` of ``TransformerConv`` (``concat=True``, ``beta=False``,
+``root_weight=True``, dropout off) is::
 
-    alpha_ijh = softmax_j( q_ih . (W_k,h x_j + b_k,h + W_e,h a_ij) / sqrt(C) ),  q = W_q x + b_q
-    out_ih    = sum_j alpha_ijh (W_v,h x_j + b_v,h + W_e,h a_ij)  (+ W_skip x_i + b_skip)
+    alpha_ijh = softmax_j( q_ih . (k_jh + W_e,h a_ij) / sqrt(C) ),  q = W_q x + b_q, k = W_k x + b_k
+    out_ih    = sum_j alpha_ijh (v_jh + W_e,h a_ij) + (W_s x_i + b_s)_h,  v = W_v x + b_v
 
 which is computed here, exactly, as::
 
-    alpha_ijh = softmax_j( ((W_k,h^T q_ih) . x_j + (W_e,h^T q_ih) . a_ij) / sqrt(C) )
-    out_ih    = W_v,h (sum_j alpha_ijh x_j) + b_v,h + W_e,h (sum_j alpha_ijh a_ij)
+    [q / sqrt(C) | k | v | s] = x @ [W_q / sqrt(C) | W_k | W_v | W_s]^T + b    (one GEMM)
+    alpha_ijh = softmax_j( q_ih . k_jh + (W_e,h^T q_ih) . a_ij )
+    out_ih    = sum_j alpha_ijh v_jh + W_e,h (sum_j alpha_ijh a_ij) + s_ih
 
-(``q_ih . b_k,h`` is the same for every ``j`` and cancels in the softmax; the ``alpha`` sum to
-one). Only the raw node features are gathered, once per layer, as a ``(N, k, D)`` tensor shared
-by keys and values; no ``(E, heads, C)`` key, value or message tensor is formed. The parameters
-are the ``TransformerConv`` module's own, so state dicts are unchanged.
+(the ``alpha`` sum to one). The edge term never forms a ``(E, heads, C)`` tensor: it enters as the
+query pulled back through ``W_e`` (``edge_dim`` numbers per head) and as the ``alpha``-weighted sum
+of the raw edge features, projected once per node. Keys and values are gathered once per layer as
+one ``(k, 2 D)`` row block per target; the four node projections are one matrix product. The
+parameters are the ``TransformerConv`` module's own, so state dicts are unchanged.
+
+Memory: on these CPUs a freshly allocated large tensor costs more than the arithmetic done on
+it (first-touch page faults), so without autograd the targets run ``chunk_size`` at a time
+through small buffers that are allocated once per forward (:class:`Workspace`) and stay in
+cache; nothing of size ``(E, .)`` is allocated. With autograd the same operations run on the whole
+graph at once (the backward pass needs the gathered blocks). ``compiled=True`` (inference, CPU or
+CUDA) runs the same expression through ``torch.compile``, which fuses the gather, products and
+softmax into one loop.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 from torch import Tensor
 from torch_geometric.nn import TransformerConv
 
-# Targets per chunk of the inference path (1024 x k=10 x D=256 float32 neighbours: 10 MB). On
-# the 2-core bench machine 256 to 1024 were as fast (3x the unchunked speed); fewer, larger
-# chunks suffer less when the cores are shared.
-CHUNK_SIZE = 1024
+# Targets per chunk of the CPU inference path: 128 x k=10 rows of keys and values (2 x 256 fp32)
+# are 2.6 MB, about a core's L2. On the 2-core bench machine 64 to 256 were within 10 %.
+CHUNK_SIZE = 128
 
 
 class NeighbourTable(NamedTuple):
@@ -79,84 +89,153 @@ def supports(conv: TransformerConv, edge_attr: Tensor | None = None) -> bool:
             and (edge_attr is None) == (conv.lin_edge is None))
 
 
-def _attend(query_key: Tensor, query_edge: Tensor | None, x: Tensor, sources: Tensor,
-            edges: Tensor | None, out: tuple[Tensor, Tensor | None] | None = None
-            ) -> tuple[Tensor, Tensor | None]:
-    """Attention of ``n`` target nodes over their ``k`` sources (module docstring).
+class Workspace:
+    """Scratch buffers reused by every :func:`transformer_conv` call of one forward pass.
+
+    ``get(name, shape, like)`` returns a buffer of at least that many elements (grown when too
+    small), viewed as ``shape``; the caller must be done with a buffer before asking for the same
+    name again. Not shared between threads.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, Tensor] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], like: Tensor) -> Tensor:
+        size = math.prod(shape)
+        buffer = self._buffers.get(name)
+        if (buffer is None or buffer.numel() < size or buffer.dtype != like.dtype
+                or buffer.device != like.device):
+            buffer = like.new_empty(size)
+            self._buffers[name] = buffer
+        return buffer[:size].view(shape)
+
+
+def _fused_projection(conv: TransformerConv) -> tuple[Tensor, Tensor]:
+    """``[W_q / sqrt(C); W_k; W_v; W_s]`` ``(4 heads C, D)`` and the matching bias."""
+    scale = 1.0 / math.sqrt(conv.out_channels)
+    linears = (conv.lin_query, conv.lin_key, conv.lin_value, conv.lin_skip)
+    weight = torch.cat([linear.weight for linear in linears])
+    bias = torch.cat([linear.bias if linear.bias is not None
+                      else linear.weight.new_zeros(linear.weight.shape[0]) for linear in linears])
+    width = conv.heads * conv.out_channels
+    weight[:width] *= scale  # a fresh tensor from cat: scaling it in place keeps autograd exact
+    bias[:width] *= scale
+    return weight, bias
+
+
+def _dense_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
+                     edge_weight: Tensor | None, heads: int) -> Tensor:
+    """The layer on whole tensors (autograd, and the expression ``torch.compile`` fuses).
 
     Args:
-        query_key: ``(n, heads, D)``; ``query_edge`` ``(n, heads, edge_dim)`` or None.
-        x: ``(N, D)`` all node features; ``sources`` ``(n, k)`` rows of ``x``.
-        edges: ``(n, k, edge_dim)`` or None.
-        out: buffers for the results, or None to allocate them.
+        projected: ``(N, 4 heads C)`` = ``[q / sqrt(C) | k | v | s]``.
+        sources: ``(N, k)``; ``edges`` ``(N, k, edge_dim)`` or None;
+        edge_weight: ``(heads, C, edge_dim)`` or None.
 
     Returns:
-        ``sum_j alpha_ijh x_j`` ``(n, heads, D)`` and ``sum_j alpha_ijh a_ij``
-        ``(n, heads, edge_dim)`` (None without edges).
+        ``(N, heads C)``.
     """
-    num_targets, k = sources.shape
-    neighbours = x.index_select(0, sources.reshape(-1)).view(num_targets, k, x.shape[1])
-    logits = torch.bmm(query_key, neighbours.transpose(1, 2))  # (n, heads, k)
+    num_nodes, k = sources.shape
+    width = projected.shape[1] // 4
+    channels = width // heads
+    query = projected[:, :width].reshape(num_nodes, 1, heads, channels)
+    keys_values = projected[:, width:3 * width].index_select(0, sources.reshape(-1))
+    keys_values = keys_values.view(num_nodes, k, 2, heads, channels)
+    logits = (keys_values[:, :, 0] * query).sum(-1)  # (N, k, heads)
     if edges is not None:
-        logits = logits.baddbmm(query_edge, edges.transpose(1, 2))
-    alpha = torch.softmax(logits, dim=-1)
-    if out is None:
-        return torch.bmm(alpha, neighbours), None if edges is None else torch.bmm(alpha, edges)
-    torch.bmm(alpha, neighbours, out=out[0])
+        query_edge = torch.einsum("nhc,hce->nhe", query.squeeze(1), edge_weight)
+        logits = logits + torch.einsum("nke,nhe->nkh", edges, query_edge)
+    alpha = torch.softmax(logits, dim=1)
+    out = (keys_values[:, :, 1] * alpha.unsqueeze(-1)).sum(1)  # (N, heads, C)
     if edges is not None:
-        torch.bmm(alpha, edges, out=out[1])
+        edge_sum = torch.einsum("nkh,nke->nhe", alpha, edges)
+        out = out + torch.einsum("nhe,hce->nhc", edge_sum, edge_weight)
+    return out.reshape(num_nodes, width) + projected[:, 3 * width:]
+
+
+def _chunked_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
+                       edge_weight: Tensor | None, heads: int, chunk_size: int,
+                       workspace: Workspace) -> Tensor:
+    """:func:`_dense_attention` without autograd, ``chunk_size`` targets at a time through
+    ``workspace`` buffers (module docstring)."""
+    num_nodes, k = sources.shape
+    width = projected.shape[1] // 4
+    channels = width // heads
+    query = projected[:, :width]
+    keys_values = projected[:, width:3 * width]
+    out = projected.new_empty(num_nodes, heads, channels)
+    chunk = min(chunk_size, num_nodes)
+    gathered = workspace.get("gathered", (chunk * k, 2 * width), projected)
+    products = workspace.get("products", (chunk, k, width), projected)
+    logits = workspace.get("logits", (chunk, k, heads), projected)
+    query_edge = edge_sum = None
+    if edges is not None:
+        query_edge = torch.einsum("nhc,hce->nhe", query.view(num_nodes, heads, channels),
+                                  edge_weight)
+        edge_sum = workspace.get("edge_sum", (num_nodes, heads, edges.shape[-1]), projected)
+    for start in range(0, num_nodes, chunk):
+        n = min(chunk, num_nodes - start)
+        rows = slice(start, start + n)
+        block = torch.index_select(keys_values, 0, sources[rows].reshape(-1),
+                                   out=gathered[:n * k]).view(n, k, 2 * width)
+        product = torch.mul(block[:, :, :width], query[rows].unsqueeze(1), out=products[:n])
+        logit = torch.sum(product.view(n, k, heads, channels), -1, out=logits[:n])
+        if edges is not None:
+            logit.baddbmm_(edges[rows], query_edge[rows].transpose(1, 2))
+        alpha = torch.softmax(logit, dim=1)  # (n, k, heads), small
+        weighted = torch.mul(block[:, :, width:].view(n, k, heads, channels),
+                             alpha.unsqueeze(-1), out=products[:n].view(n, k, heads, channels))
+        torch.sum(weighted, 1, out=out[rows])
+        if edges is not None:
+            torch.bmm(alpha.transpose(1, 2), edges[rows], out=edge_sum[rows])
+    if edges is not None:
+        out += torch.einsum("nhe,hce->nhc", edge_sum, edge_weight)
+    out = out.view(num_nodes, width)
+    out += projected[:, 3 * width:]
     return out
 
 
-def transformer_conv(conv: TransformerConv, x: Tensor, table: NeighbourTable,
-                     edge_attr: Tensor | None = None, chunk_size: int = CHUNK_SIZE) -> Tensor:
-    """``conv(x, edge_index, edge_attr)`` for the regular graph ``table`` (module docstring).
+_compiled: dict[str, Callable[..., Tensor]] = {}
 
-    Without autograd the targets are processed ``chunk_size`` at a time, so the gathered
-    ``(chunk, k, D)`` neighbours stay in cache between the two products that read them.
+
+def _compiled_attention() -> Callable[..., Tensor]:
+    """:func:`_dense_attention` through ``torch.compile`` (built on first use, dynamic shapes)."""
+    if "dense" not in _compiled:
+        _compiled["dense"] = torch.compile(_dense_attention, dynamic=True)
+    return _compiled["dense"]
+
+
+def transformer_conv(conv: TransformerConv, x: Tensor, table: NeighbourTable,
+                     edge_attr: Tensor | None = None, chunk_size: int = CHUNK_SIZE,
+                     workspace: Workspace | None = None, compiled: bool = False) -> Tensor:
+    """``conv(x, edge_index, edge_attr)`` for the regular graph ``table`` (module docstring).
 
     Args:
         conv: a ``TransformerConv`` for which :func:`supports` holds; its weights are used.
         x: ``(N, D)`` node features.
         table: the graph, every node with ``k >= 1`` sources.
         edge_attr: ``(E, edge_dim)`` edge features in ``edge_index`` order, or None.
-        chunk_size: targets per chunk without autograd.
+        chunk_size: targets per chunk of the CPU inference path.
+        workspace: buffers to reuse across calls (one per forward); None allocates them here.
+        compiled: without autograd, run the layer through ``torch.compile``.
 
     Returns:
         ``(N, heads * C)``, as ``conv`` returns.
     """
-    heads, channels = conv.heads, conv.out_channels
-    num_nodes, dim = x.shape
-    # Scaled once here rather than on the (N, heads, k) logits.
-    query = (conv.lin_query(x) * (1.0 / math.sqrt(channels))).view(num_nodes, heads, channels)
-    key_weight = conv.lin_key.weight.view(heads, channels, dim)
-    value_weight = conv.lin_value.weight.view(heads, channels, dim)
-    # (N, heads, D): the query pulled back through the key projection.
-    query_key = torch.einsum("nhc,hcd->nhd", query, key_weight)
-    query_edge = edges = edge_weight = None
-    if edge_attr is not None:
-        edge_weight = conv.lin_edge.weight.view(heads, channels, -1)
-        edges = table.edge_table(edge_attr)  # (N, k, edge_dim)
-        query_edge = torch.einsum("nhc,hce->nhe", query, edge_weight)
-    if torch.is_grad_enabled():
-        aggregated, edge_aggregated = _attend(query_key, query_edge, x, table.sources, edges)
-    else:
-        aggregated = x.new_empty(num_nodes, heads, dim)
-        edge_aggregated = None if edges is None else x.new_empty(num_nodes, heads,
-                                                                 edges.shape[-1])
-        for start in range(0, num_nodes, chunk_size):
-            rows = slice(start, start + chunk_size)
-            _attend(query_key[rows], None if edges is None else query_edge[rows], x,
-                    table.sources[rows], None if edges is None else edges[rows],
-                    out=(aggregated[rows], None if edges is None else edge_aggregated[rows]))
-    out = torch.einsum("nhd,hcd->nhc", aggregated, value_weight)
-    if conv.lin_value.bias is not None:
-        out = out + conv.lin_value.bias.view(heads, channels)
-    if edge_aggregated is not None:
-        out = out + torch.einsum("nhe,hce->nhc", edge_aggregated, edge_weight)
-    out = out.reshape(num_nodes, heads * channels) + conv.lin_skip(x)
-    if torch.is_grad_enabled() and conv.lin_key.bias is not None:
-        # b_k cancels in the softmax, so its gradient is exactly zero; keeping it in the graph
-        # gives it that zero instead of None, which DDP's reducer needs (no unused parameters).
-        out = out + 0.0 * conv.lin_key.bias.sum()
-    return out
+    weight, bias = _fused_projection(conv)
+    edges = None if edge_attr is None else table.edge_table(edge_attr)  # (N, k, edge_dim)
+    edge_weight = (None if edge_attr is None
+                   else conv.lin_edge.weight.view(conv.heads, conv.out_channels, -1))
+    inference = not torch.is_grad_enabled()
+    if compiled and inference:
+        return _compiled_attention()(torch.addmm(bias, x, weight.T), table.sources, edges,
+                                     edge_weight, conv.heads)
+    # The chunked path writes into out= buffers, which autocast's mixed dtypes would break.
+    if not inference or x.device.type != "cpu" or torch.is_autocast_enabled("cpu"):
+        return _dense_attention(torch.addmm(bias, x, weight.T), table.sources, edges,
+                                edge_weight, conv.heads)
+    workspace = Workspace() if workspace is None else workspace
+    projected = torch.addmm(bias, x, weight.T,
+                            out=workspace.get("projected", (x.shape[0], weight.shape[0]), x))
+    return _chunked_attention(projected, table.sources, edges, edge_weight, conv.heads,
+                              chunk_size, workspace)
