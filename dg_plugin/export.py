@@ -8,12 +8,14 @@
 ``descriptor_dim`` (size of the input descriptors the matcher expects; null = any),
 ``dg_plugin_version`` and ``format_version``. ``dg_plugin.load_matcher(folder)`` reads it back.
 
-``--onnx`` also writes ``assignment_head.onnx`` (DynamicGlue: final node embeddings
-``nodes0 (N, d)``, ``nodes1 (M, d)`` -> log assignment ``(N+1, M+1)``) or ``mnn.onnx`` (MNN:
-``descriptors0 (N, D)``, ``descriptors1 (M, D)`` -> ``matches0 (N,)``, ``matching_scores0 (N,)``).
-DynamicGlue's graph construction (k-NN / top-k edges, the weighted 8-point fit whose eigen
-decomposition ONNX lacks) and PyG's scatter-based attention are not exported: run those in
-PyTorch.
+``--onnx`` also writes an ONNX graph with dynamic keypoint counts (``pip install -e .[onnx]``):
+
+- DynamicGlue: ``dynamicglue.onnx``, the whole model for one pair (graph formation, lightweight
+  matching, the 8-point fit and epipolar edge features, every layer, the head and the match
+  filter; :mod:`dg_plugin.onnx` documents the inputs and outputs), and ``dynamicglue.json``
+  (``k_self``, ``k_cross``, ``input_dim``) for :class:`dg_plugin.onnx.OnnxMatcher`;
+- MNN: ``mnn.onnx``, ``descriptors0 (N, D)``, ``descriptors1 (M, D)`` -> ``matches0 (N,)``,
+  ``matching_scores0 (N,)`` (without a ratio test).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from torch import Tensor, nn
 
 import dg_plugin
 from dg_plugin.api import CONFIG_FILE, WEIGHTS_FILE, PairMatcher, load_matcher
+from dg_plugin.io import write_atomic
 
 FORMAT_VERSION = 1
 
@@ -39,20 +42,20 @@ def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,
     Args:
         source: a checkpoint, an exported folder, a zoo name, or a loaded :class:`PairMatcher`.
         out_dir: the folder to write (created).
-        onnx: also export the ONNX-traceable part (see the module docstring); needs ``onnx``.
+        onnx: also export the ONNX graph (see the module docstring); needs ``onnx``.
 
     Returns:
         ``out_dir`` as a Path.
     """
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
     matcher = source if isinstance(source, PairMatcher) else load_matcher(source)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     state_dict = {key: value.detach().cpu().contiguous()
                   for key, value in matcher.matcher.state_dict().items()}
-    save_file(state_dict, str(out_dir / WEIGHTS_FILE),
-              metadata={"matcher": matcher.name, "dg_plugin_version": dg_plugin.__version__})
+    write_atomic(out_dir / WEIGHTS_FILE, save(state_dict, metadata={
+        "matcher": matcher.name, "dg_plugin_version": dg_plugin.__version__}))
     config = {
         "matcher": matcher.name,
         "matcher_conf": matcher.conf,
@@ -61,7 +64,7 @@ def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,
         "trained_with_dg_plugin_version": matcher.version,
         "format_version": FORMAT_VERSION,
     }
-    (out_dir / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
+    write_atomic(out_dir / CONFIG_FILE, json.dumps(config, indent=2) + "\n")
     if onnx:
         export_onnx(matcher, out_dir)
     return out_dir
@@ -92,43 +95,34 @@ class _MutualNearestNeighborOnnx(nn.Module):
         return matches0, scores0
 
 
-class _AssignmentHeadOnnx(nn.Module):
-    def __init__(self, head: nn.Module) -> None:
-        super().__init__()
-        self.head = head
-
-    def forward(self, nodes0: Tensor, nodes1: Tensor) -> Tensor:
-        return self.head(nodes0, nodes1)[0]
-
-
 def export_onnx(matcher: PairMatcher, out_dir: str | Path) -> Path:
-    """Export the ONNX-traceable part of ``matcher`` into ``out_dir``; return the file."""
+    """Export ``matcher`` (DynamicGlue or MNN) as ONNX into ``out_dir``; return the file."""
+    from dg_plugin.models.dynamicglue import DynamicGlue
+    from dg_plugin.onnx import ONNX_FILE, export_dynamicglue_onnx
+
     try:
         import onnx  # noqa: F401  (torch.onnx.export needs it)
     except ImportError as error:
-        raise ImportError("ONNX export needs the `onnx` package: pip install onnx") from error
+        raise ImportError("ONNX export needs the `onnx` package: pip install -e .[onnx]") \
+            from error
     out_dir = Path(out_dir)
-    inner = matcher.matcher.cpu()
-    if matcher.name == "mnn":
-        if getattr(inner, "ratio_threshold", None) is not None:
-            raise NotImplementedError("ONNX export of MNN with a ratio test is not implemented")
-        module: nn.Module = _MutualNearestNeighborOnnx(inner.normalize)
-        dim = 128
-        names, outputs, path = (["descriptors0", "descriptors1"],
-                                ["matches0", "matching_scores0"], out_dir / "mnn.onnx")
-    elif hasattr(inner, "head"):
-        module = _AssignmentHeadOnnx(inner.head)
-        dim = inner.descriptor_dim
-        names, outputs, path = (["nodes0", "nodes1"], ["log_assignment"],
-                                out_dir / "assignment_head.onnx")
-    else:
-        raise NotImplementedError(f"ONNX export is not implemented for matcher {matcher.name!r}")
-    example = (torch.randn(7, dim), torch.randn(5, dim))
-    dynamic_axes: dict[str, dict[int, str]] = {names[0]: {0: "N"}, names[1]: {0: "M"}}
-    if matcher.name == "mnn":
-        dynamic_axes = {names[0]: {0: "N", 1: "D"}, names[1]: {0: "M", 1: "D"}}
-    torch.onnx.export(module.eval(), example, str(path), input_names=names, output_names=outputs,
-                      dynamic_axes=dynamic_axes, dynamo=False)
+    inner = matcher.matcher
+    if isinstance(inner, DynamicGlue):
+        return export_dynamicglue_onnx(inner, out_dir / ONNX_FILE)
+    if matcher.name != "mnn":
+        raise NotImplementedError(f"ONNX export is implemented for DynamicGlue and MNN, not "
+                                  f"{matcher.name!r}")
+    if getattr(inner, "ratio_threshold", None) is not None:
+        raise NotImplementedError("ONNX export of MNN with a ratio test is not implemented")
+    path = out_dir / "mnn.onnx"
+    temporary = path.with_name(path.name + ".tmp")
+    torch.onnx.export(_MutualNearestNeighborOnnx(inner.normalize).eval(),
+                      (torch.randn(7, 128), torch.randn(5, 128)), str(temporary),
+                      input_names=["descriptors0", "descriptors1"],
+                      output_names=["matches0", "matching_scores0"],
+                      dynamic_axes={"descriptors0": {0: "N", 1: "D"},
+                                    "descriptors1": {0: "M", 1: "D"}}, dynamo=False)
+    temporary.replace(path)
     return path
 
 
@@ -137,7 +131,8 @@ def main(argv: Sequence[str] | None = None) -> Any:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint", help="a .ckpt file, an exported folder or a zoo name")
     parser.add_argument("out_dir", help="folder to write model.safetensors and config.json into")
-    parser.add_argument("--onnx", action="store_true", help="also write the ONNX-traceable part")
+    parser.add_argument("--onnx", action="store_true",
+                        help="also write the ONNX graph (DynamicGlue: dynamicglue.onnx)")
     args = parser.parse_args(argv)
     out_dir = export_matcher(args.checkpoint, args.out_dir, onnx=args.onnx)
     print(f"exported {args.checkpoint} to {out_dir}")

@@ -36,6 +36,7 @@ keypoints per image (``topk`` takes a fixed ``k``; PyTorch caps it for smaller i
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from pathlib import Path
@@ -46,10 +47,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dg_plugin.graph import topk_indices
 from dg_plugin.geometry import (intrinsics_from_image_size, normalize_keypoints_exportable,
                                 symmetric_epipolar_distance_exportable,
                                 weighted_fundamental_exportable)
+from dg_plugin.graph import topk_indices
+from dg_plugin.io import write_atomic
 
 def _topk_indices(values: Tensor, k: int, dim: int = 1, largest: bool = True) -> Tensor:
     """:func:`dg_plugin.graph.topk_indices` (exact ties to the lower index) as ``(rows, k)``
@@ -277,7 +279,8 @@ def export_dynamicglue_onnx(model: nn.Module, path: str | Path, opset: int = OPS
                         f"{type(model).__name__}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    module = DynamicGlueOnnx(model.cpu().eval()).eval()
+    # A CPU copy: the caller's model keeps its device and mode.
+    module = DynamicGlueOnnx(copy.deepcopy(model).cpu().eval()).eval()
     dynamic_axes = {"keypoints0": {0: "N"}, "descriptors0": {0: "N"},
                     "keypoints1": {0: "M"}, "descriptors1": {0: "M"},
                     "matches0": {0: "N"}, "matching_scores0": {0: "N"},
@@ -291,9 +294,7 @@ def export_dynamicglue_onnx(model: nn.Module, path: str | Path, opset: int = OPS
                           dynamic_axes=dynamic_axes, opset_version=opset, dynamo=False)
     temporary.replace(path)
     conf = {"k_self": model.k_self, "k_cross": model.k_cross, "input_dim": model.input_dim}
-    meta_path = path.with_suffix(".json")
-    meta_path.with_name(meta_path.name + ".tmp").write_text(json.dumps(conf, indent=2) + "\n")
-    meta_path.with_name(meta_path.name + ".tmp").replace(meta_path)
+    write_atomic(path.with_suffix(".json"), json.dumps(conf, indent=2) + "\n")
     return path
 
 
