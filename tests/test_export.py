@@ -1,4 +1,4 @@
-"""python -m dg_plugin.export: safetensors + config.json folders, and the ONNX parts."""
+"""python -m dg_plugin.export: safetensors + config.json folders, and the ONNX graphs."""
 
 from __future__ import annotations
 
@@ -68,16 +68,24 @@ def test_folder_without_weights_says_what_is_missing(tmp_path):
         dg_plugin.load_matcher(tmp_path)
 
 
-def test_onnx_assignment_head_equals_torch(dg_module_and_checkpoint, tmp_path):  # noqa: F811
-    ort = pytest.importorskip("onnxruntime")
+def test_cli_onnx_exports_the_whole_model_equal_to_the_checkpoint(dg_module_and_checkpoint,  # noqa: F811
+                                                                  tmp_path):
+    pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
+    from dg_plugin.onnx import OnnxMatcher
+
     export_main([str(dg_module_and_checkpoint[1]), str(tmp_path), "--onnx"])
-    session = ort.InferenceSession(str(tmp_path / "assignment_head.onnx"))
-    nodes0, nodes1 = torch.randn(9, 32), torch.randn(6, 32)
-    (log_assignment,) = session.run(None, {"nodes0": nodes0.numpy(), "nodes1": nodes1.numpy()})
-    with torch.no_grad():
-        expected = dg_module_and_checkpoint[0].matcher.head(nodes0, nodes1)[0]
-    torch.testing.assert_close(torch.from_numpy(log_assignment), expected, rtol=1e-5, atol=1e-5)
+    assert json.loads((tmp_path / "dynamicglue.json").read_text()) == {
+        "k_self": 10, "k_cross": 10, "input_dim": 256}
+    onnx_matcher = OnnxMatcher(tmp_path / "dynamicglue.onnx")
+    from_checkpoint = dg_plugin.load_matcher(dg_module_and_checkpoint[1])
+    for num0, num1, seed in ((45, 35, 11), (80, 120, 12)):
+        pair = random_pair(num0, num1, seed=seed)
+        expected, out = from_checkpoint(pair), onnx_matcher(pair)
+        assert len(expected["matches"]) > 0
+        assert torch.equal(out["matches"], expected["matches"])
+        assert torch.equal(out["matches1"], expected["matches1"])
+        torch.testing.assert_close(out["scores"], expected["scores"], rtol=0, atol=1e-4)
 
 
 def test_onnx_mnn_equals_torch(tmp_path):

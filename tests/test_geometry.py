@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from dg_plugin.geometry import (cross_edge_features, fallback_log_distance,
-                                normalize_keypoints, symmetric_epipolar_distance,
-                                weighted_fundamental)
+from dg_plugin.geometry import (cross_edge_features, fallback_log_distance, inverse_3x3,
+                                intrinsics_from_image_size, normalize_keypoints,
+                                normalize_keypoints_exportable, smallest_symmetric_eigenvector,
+                                symmetric_epipolar_distance,
+                                symmetric_epipolar_distance_exportable, weighted_fundamental,
+                                weighted_fundamental_exportable)
 
 K = np.array([[400.0, 0.0, 160.0], [0.0, 410.0, 120.0], [0.0, 0.0, 1.0]])
 
@@ -188,3 +191,105 @@ def test_normalize_keypoints_with_and_without_intrinsics():
     homogeneous = np.column_stack([keypoints.numpy(), np.ones(3)])
     camera = homogeneous @ np.linalg.inv(K).T
     np.testing.assert_allclose(by_k.numpy(), camera[:, :2] / camera[:, 2:], rtol=1e-12)
+
+
+# ONNX-exportable versions (no SVD / eigh / inverse) against kornia and torch.linalg -----------
+
+def _noisy_scene_with_outliers(seed):
+    """Normalised coordinates of a two-view scene with pixel noise, a third outliers and
+    similarity-like weights in [0, 1] (some exactly 0), as the lightweight matching gives."""
+    pixels0, pixels1, _ = _two_view_scene(60, seed=seed)
+    rng = np.random.default_rng(seed)
+    pixels1 = pixels1 + torch.from_numpy(rng.normal(0, 0.5, pixels1.shape))
+    pixels1[:20] = torch.from_numpy(rng.uniform([0, 0], [320, 240], (20, 2)))
+    K_t = torch.from_numpy(K).float()
+    points0 = normalize_keypoints(pixels0.float(), K=K_t)
+    points1 = normalize_keypoints(pixels1.float(), K=K_t)
+    weights = torch.from_numpy(rng.uniform(0, 1, 60)).float()
+    weights[rng.choice(60, 10, replace=False)] = 0.0
+    return points0, points1, weights
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_exportable_eight_point_equals_kornia_up_to_scale(seed):
+    points0, points1, weights = _noisy_scene_with_outliers(seed)
+    expected = weighted_fundamental(points0, points1, weights)
+    estimate, valid = weighted_fundamental_exportable(points0, points1, weights)
+    assert bool(valid) and expected is not None
+    assert _same_up_to_scale(estimate.double(), expected.double()) < 1e-5
+    # Both are scaled to F[2, 2] = 1 and rank 2, as kornia returns them.
+    torch.testing.assert_close(estimate, expected, rtol=1e-4, atol=1e-5)
+    assert torch.linalg.svdvals(estimate.double())[2] < 1e-6 * torch.linalg.svdvals(
+        estimate.double())[0]
+    # The epipolar features only see F through these distances.
+    torch.testing.assert_close(symmetric_epipolar_distance_exportable(points0, points1, estimate),
+                               symmetric_epipolar_distance(points0, points1, expected),
+                               rtol=1e-4, atol=1e-9)
+
+
+def test_exportable_eight_point_recovers_exact_fundamental():
+    pixels0, pixels1, fundamental = _two_view_scene(30)
+    estimate, valid = weighted_fundamental_exportable(pixels0, pixels1,
+                                                      torch.ones(30, dtype=torch.float64))
+    assert bool(valid)
+    assert _same_up_to_scale(estimate, fundamental) < 1e-6
+
+
+def test_exportable_eight_point_flags_exactly_the_rejected_cases():
+    pixels0, pixels1, _ = _two_view_scene(12)
+    weights = torch.zeros(12, dtype=torch.float64)
+    weights[:7] = 0.5
+    line = torch.linspace(0, 1, 12, dtype=torch.float64)[:, None]
+    collinear1 = torch.cat([line * 90, line * 30 + 5], 1)
+    for points1, w in ((pixels1, weights), (collinear1, torch.ones(12, dtype=torch.float64)),
+                       (torch.full((12, 2), 7.0, dtype=torch.float64),
+                        torch.ones(12, dtype=torch.float64))):
+        assert weighted_fundamental(pixels0, points1, w) is None
+        estimate, valid = weighted_fundamental_exportable(pixels0, points1, w)
+        assert not bool(valid) and torch.isfinite(estimate).all()
+    weights[7] = 0.5
+    assert bool(weighted_fundamental_exportable(pixels0, pixels1, weights)[1])
+
+
+@pytest.mark.parametrize("rank", [9, 8, 6])
+def test_smallest_eigenvector_equals_eigh(rank):
+    generator = torch.Generator().manual_seed(rank)
+    factor = torch.randn(40, 9, generator=generator, dtype=torch.float64)
+    if rank < 9:  # an exact null space of dimension 9 - rank: any unit vector in it will do
+        factor = factor @ torch.randn(9, rank, generator=generator, dtype=torch.float64) @ \
+            torch.randn(rank, 9, generator=generator, dtype=torch.float64)
+    matrix = factor.T @ factor
+    vector = smallest_symmetric_eigenvector(matrix)
+    eigenvalues, eigenvectors = torch.linalg.eigh(matrix)
+    assert abs(float(vector.norm()) - 1.0) < 1e-12
+    # Rayleigh quotient = the smallest eigenvalue (relative to the largest).
+    assert float(vector @ matrix @ vector - eigenvalues[0]) < 1e-12 * float(eigenvalues[-1])
+    if rank == 9:
+        expected = eigenvectors[:, 0]
+        assert min(float((vector - expected).norm()), float((vector + expected).norm())) < 1e-9
+
+
+def test_exportable_distance_clamps_degenerate_lines_like_the_reference():
+    fundamental = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    points = torch.tensor([[0.0, 0.0], [1.0, 2.0], [1e3, -2e3]])
+    torch.testing.assert_close(
+        symmetric_epipolar_distance_exportable(points, points.flip(0), fundamental, 1e4),
+        symmetric_epipolar_distance(points, points.flip(0), fundamental, 1e4))
+    assert symmetric_epipolar_distance_exportable(points[:1], points[:1], fundamental,
+                                                  1e4).tolist() == [1e4]
+
+
+def test_inverse_3x3_and_exportable_normalisation():
+    generator = torch.Generator().manual_seed(0)
+    matrix = torch.randn(5, 3, 3, generator=generator, dtype=torch.float64) + 3 * torch.eye(3)
+    torch.testing.assert_close(inverse_3x3(matrix), torch.linalg.inv(matrix))
+    keypoints = torch.rand(50, 2, generator=generator) * torch.tensor([640.0, 480.0])
+    K_t = torch.from_numpy(K).float()
+    torch.testing.assert_close(normalize_keypoints_exportable(keypoints, K_t),
+                               normalize_keypoints(keypoints, K=K_t), rtol=0, atol=1e-6)
+    # The image-size normalisation is the one of K = [[s, 0, W/2], [0, s, H/2], [0, 0, 1]].
+    size = torch.tensor([640.0, 480.0])
+    K_size = intrinsics_from_image_size(size)
+    assert K_size.tolist() == [[640.0, 0.0, 320.0], [0.0, 640.0, 240.0], [0.0, 0.0, 1.0]]
+    torch.testing.assert_close(normalize_keypoints_exportable(keypoints, K_size.float()),
+                               normalize_keypoints(keypoints, size), rtol=0, atol=1e-6)
