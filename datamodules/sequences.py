@@ -67,6 +67,7 @@ class SequenceFrame:
     T_world_cam: np.ndarray | None
     image_left_path: str = ""
     image_right_path: str = ""
+    instance_poses: dict[int, np.ndarray] | None = None
 
 
 def read_gray(path: str | Path, image_size: tuple[int, int] | None = None) -> np.ndarray:
@@ -122,7 +123,9 @@ class ImageSequence:
         mask_paths: optional per-frame instance-id PNGs (ids stable over time).
         sparse_depth: optional ``{frame index: (P, 3) u, v, depth}`` (4Seasons keyframes): the
             frame's ``depth`` is then this sparse map (NaN elsewhere).
-        instances: optional ``{id: object with is_moving}`` ground truth (Waymo boxes).
+        instances: optional ``{id: object with is_moving and boxes}`` ground truth (Waymo).
+        instance_poses: optional per-frame ``{id: (4, 4) object-to-world}`` ground truth; with
+            ``instances`` it gives the pipeline's per-pair motion truth.
         landmarks: optional ``{frame index: landmark ids}`` (SLAM map) for pair selection.
     """
 
@@ -139,6 +142,7 @@ class ImageSequence:
     mask_paths: list[str] | None = None
     sparse_depth: dict[int, np.ndarray] | None = None
     instances: dict[int, Any] | None = None
+    instance_poses: list[dict[int, np.ndarray]] | None = None
     landmarks: dict[int, set[int]] | None = None
 
     def __post_init__(self) -> None:
@@ -147,7 +151,8 @@ class ImageSequence:
         self.poses = np.asarray(self.poses, np.float64)
         for field, value in (("timestamps", self.timestamps), ("poses", self.poses),
                              ("right_paths", self.right_paths),
-                             ("depth_paths", self.depth_paths), ("mask_paths", self.mask_paths)):
+                             ("depth_paths", self.depth_paths), ("mask_paths", self.mask_paths),
+                             ("instance_poses", self.instance_poses)):
             if value is not None and len(value) != n:
                 raise ValueError(f"sequence {self.name}: {field} has {len(value)} entries for "
                                  f"{n} images")
@@ -188,7 +193,8 @@ class ImageSequence:
         return SequenceFrame(index, float(self.timestamps[index]), left, right, depth, instance,
                              pose if np.isfinite(pose).all() else None,
                              str(self.left_paths[index]),
-                             "" if self.right_paths is None else str(self.right_paths[index]))
+                             "" if self.right_paths is None else str(self.right_paths[index]),
+                             None if self.instance_poses is None else self.instance_poses[index])
 
     def subset(self, indices: Sequence[int]) -> "ImageSequence":
         """The frames ``indices`` (in that order) as a new sequence."""
@@ -207,6 +213,8 @@ class ImageSequence:
             self, timestamps=self.timestamps[indices], left_paths=pick(self.left_paths),
             right_paths=pick(self.right_paths), poses=self.poses[indices],
             depth_paths=pick(self.depth_paths), mask_paths=pick(self.mask_paths),
+            instance_poses=None if self.instance_poses is None else
+            [self.instance_poses[i] for i in indices],
             sparse_depth=remap(self.sparse_depth), landmarks=remap(self.landmarks))
 
     def signature(self) -> dict[str, Any]:

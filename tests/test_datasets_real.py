@@ -45,8 +45,9 @@ def _texture(seed: int = 0) -> np.ndarray:
 class PlaneWorld:
     """A textured plane at ``distance`` metres in front of ``T_world_cam0``, 0.02 m per texel."""
 
-    def __init__(self, T_world_cam0: np.ndarray, distance: float = 15.0, texel: float = 0.02):
-        self.texture = _texture()
+    def __init__(self, T_world_cam0: np.ndarray, distance: float = 15.0, texel: float = 0.02,
+                 texture: np.ndarray | None = None):
+        self.texture = _texture() if texture is None else texture
         height, width = self.texture.shape
         R, C = T_world_cam0[:3, :3], T_world_cam0[:3, 3]
         self.ex, self.ey = R[:, 0] * texel, R[:, 1] * texel
@@ -150,8 +151,8 @@ class MovingBox:
     """A textured 3 m x 2 m board 8 m ahead that slides 0.3 m to the right per frame."""
 
     def __init__(self, T_world_cam0: np.ndarray, speed: float = 0.3):
-        self.board = PlaneWorld(T_world_cam0, distance=8.0, texel=0.02)
-        self.board.texture = cv2.resize(_texture(seed=3), (150, 100))
+        self.board = PlaneWorld(T_world_cam0, distance=8.0, texel=0.02,
+                                texture=cv2.resize(_texture(seed=3), (150, 100)))
         self.step = T_world_cam0[:3, 0] * speed
 
     def render(self, K: np.ndarray, T_world_cam: np.ndarray, size: tuple[int, int],
@@ -238,10 +239,263 @@ def test_folder_labels_and_trains_and_masks_exclude_the_moving_board(folder_root
     for path in sorted((labels / "drive_b").rglob("temporal_*.npz")):
         pair = load_pair_arrays(path)
         on_board = pair["instance0"] == 1
-        moved.append(bool(pair["instance_moving"][pair["instance_ids"] == 1].all()))
+        assert on_board.sum() > 10
+        moved.append(bool(pair["instance_moving"][pair["instance_ids"] == 1].all()) and
+                     1 in pair["instance_ids"])
         # Keypoints on the sliding board are moving and never matched.
         assert (pair["moving0"] == on_board).all()
         assert (pair["gt_matches0"][on_board] < 0).all()
         # Static background keypoints do get matches.
         assert (pair["gt_matches0"][~on_board] >= 0).sum() > 10
     assert moved and all(moved)
+
+
+# Hilti ----------------------------------------------------------------------------------------
+
+HILTI_SIZE = (720, 540)
+
+
+def _hilti_camchain() -> str:
+    """A Kalibr camchain of an Alphasense-like front pair (equidistant, 11 cm baseline)."""
+    from scipy.spatial.transform import Rotation
+
+    T_cam0_imu = np.eye(4)
+    T_cam0_imu[:3, :3] = Rotation.from_euler("xyz", [90, 0, 90], degrees=True).as_matrix().T
+    T_cam0_imu[:3, 3] = [0.05, -0.02, 0.01]
+    T_cam1_cam0 = np.eye(4)
+    T_cam1_cam0[:3, :3] = Rotation.from_euler("xyz", [0.3, -0.8, 0.2], degrees=True).as_matrix()
+    T_cam1_cam0[:3, 3] = [-0.11, 0.001, 0.002]
+    T_cam1_imu = T_cam1_cam0 @ T_cam0_imu
+
+    def rows(T: np.ndarray) -> str:
+        return "".join(f"    - [{', '.join(repr(float(v)) for v in row)}]\n" for row in T)
+
+    text = ""
+    for name, T_imu, fx, extra in (("cam0", T_cam0_imu, 352.0, ""),
+                                   ("cam1", T_cam1_imu, 351.0, "  T_cn_cnm1:\n" +
+                                    rows(T_cam1_cam0))):
+        text += (f"{name}:\n  T_cam_imu:\n{rows(T_imu)}{extra}"
+                 f"  cam_overlaps: [{1 if name == 'cam0' else 0}]\n"
+                 f"  camera_model: pinhole\n"
+                 f"  distortion_coeffs: [-0.04, 0.012, -0.006, 0.001]\n"
+                 f"  distortion_model: equidistant\n"
+                 f"  intrinsics: [{fx}, {fx + 0.5}, 361.0, 272.0]\n"
+                 f"  resolution: [720, 540]\n"
+                 f"  rostopic: /alphasense/{name}/image_raw\n")
+    return text
+
+
+def _distort(rectified_image: np.ndarray, camera, rectified, side: int) -> np.ndarray:
+    """The raw fisheye image whose rectification is ``rectified_image``."""
+    width, height = HILTI_SIZE
+    xs, ys = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    raw = np.stack([xs.ravel(), ys.ravel()], 1)[None]
+    R = rectified.R_rect_cam0 if side == 0 else rectified.R_rect_cam1
+    P = rectified.K
+    mapped = cv2.fisheye.undistortPoints(raw, camera.K, camera.distortion_coeffs.reshape(4, 1),
+                                         R=R, P=P)[0].reshape(height, width, 2).astype(np.float32)
+    return cv2.remap(rectified_image, mapped[..., 0], mapped[..., 1], cv2.INTER_LINEAR)
+
+
+def make_hilti_root(root: Path, name: str, num_frames: int = 8) -> np.ndarray:
+    """Write ``<name>.bag``, ``<name>_imu.txt`` and ``camchain.yaml``; returns the rectified
+    cam0-to-world poses the datamodule must recover."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from dg_plugin.io.calib import read_kalibr_camchain, rectify_fisheye_stereo
+    from dg_plugin.io.poses import write_tum
+
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "camchain.yaml").write_text(_hilti_camchain())
+    cameras = list(read_kalibr_camchain(root / "camchain.yaml").values())
+    rectified = rectify_fisheye_stereo(*cameras)
+    poses = _forward_poses(num_frames, step=0.25)
+    frames = render_stereo_sequence(poses, rectified.K, HILTI_SIZE, rectified.baseline, False)
+    typestore = get_typestore(Stores.ROS1_NOETIC)
+    Image = typestore.types["sensor_msgs/msg/Image"]
+    Header = typestore.types["std_msgs/msg/Header"]
+    Time = typestore.types["builtin_interfaces/msg/Time"]
+    stamps = 1650000000.0 + 0.1 * np.arange(num_frames)
+    with Writer(root / f"{name}.bag") as writer:
+        connections = [writer.add_connection(f"/alphasense/cam{i}/image_raw",
+                                             "sensor_msgs/msg/Image", typestore=typestore)
+                       for i in range(2)]
+        for k, (left, right, _) in enumerate(frames):
+            ns = int(round(stamps[k] * 1e9))
+            for side, image in enumerate((left, right)):
+                raw = _distort(image, cameras[side], rectified, side)
+                msg = Image(header=Header(seq=k, stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9),
+                                          frame_id=f"cam{side}"),
+                            height=HILTI_SIZE[1], width=HILTI_SIZE[0], encoding="mono8",
+                            is_bigendian=0, step=HILTI_SIZE[0], data=raw.reshape(-1))
+                writer.write(connections[side], ns,
+                             typestore.serialize_ros1(msg, "sensor_msgs/msg/Image"))
+    # Ground truth of the IMU: T_world_imu = T_world_rect @ R_rect @ T_cam0_imu.
+    R_rect = np.eye(4)
+    R_rect[:3, :3] = rectified.R_rect_cam0
+    write_tum(root / f"{name}_imu.txt", stamps, poses @ R_rect @ cameras[0].T_cam_imu)
+    return poses
+
+
+def test_hilti_bag_rectified_poses_recovered_and_trains(tmp_path):
+    from datamodules.hilti import HiltiDataModule
+
+    root = tmp_path / "hilti"
+    poses = make_hilti_root(root, "exp01_construction_ground_level")
+    make_hilti_root(root, "exp02_construction_multilevel")
+    module = HiltiDataModule(str(root), str(tmp_path / "cache"),
+                             test_sequences=["exp02_*"])
+    [(name, seq)] = module.raw_sequences("train")
+    assert name == "exp01_construction_ground_level" and seq.num_frames == 8
+    np.testing.assert_allclose(seq.poses, poses, atol=1e-9)
+    assert seq.baseline == pytest.approx(0.11, abs=0.005)
+    # The rectified image matches the pinhole rendering it was distorted from (inside the
+    # borders the fisheye round trip resamples twice).
+    frame = seq.frame(3)
+    rendered = render_stereo_sequence(poses, seq.K, HILTI_SIZE, seq.baseline, False)[3][0]
+    inner = np.s_[60:-60, 60:-60]
+    error = np.abs(frame.image_left[inner].astype(float) - rendered[inner].astype(float))
+    assert np.median(error) < 6.0
+    metrics = _train(["data=hilti", f"data.root={root}", "data.stride=3",
+                      "data.val_sequences=[exp02_*]", "data.test_sequences=[exp02_*]"],
+                     tmp_path)
+    assert np.isfinite(metrics["train/loss"])
+
+
+# Waymo ----------------------------------------------------------------------------------------
+
+def _plane_depth(K: np.ndarray, T_world_cam: np.ndarray, plane: PlaneWorld,
+                 size: tuple[int, int]) -> np.ndarray:
+    """Exact z-depth of an (infinite) textured plane in a camera."""
+    normal = np.cross(plane.ex, plane.ey)
+    normal /= np.linalg.norm(normal)
+    xs, ys = np.meshgrid(np.arange(size[0]) + 0.0, np.arange(size[1]) + 0.0)
+    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(K).T
+    world_rays = rays @ T_world_cam[:3, :3].T
+    return (normal @ (plane.origin - T_world_cam[:3, 3]) / (world_rays @ normal)).astype(
+        np.float32)
+
+
+def make_waymo_segment(folder: Path, num_frames: int = 10) -> np.ndarray:
+    """A converted segment: a forward drive past the background wall and a sliding board (a
+    moving instance, id 7); the vehicle frame is x-forward, the camera 1.5 m up looking ahead."""
+    from dg_plugin.depth import save_depth_png
+    from dg_plugin.io.poses import write_tum
+    from tools.waymo_convert import DEPTH_SCALE, R_WAYMO_OPENCV
+
+    T_vehicle_cam = np.eye(4)
+    T_vehicle_cam[:3, :3] = R_WAYMO_OPENCV  # the camera looks along the vehicle's x axis
+    T_vehicle_cam[:3, 3] = [1.5, 0.0, 1.5]
+    camera_poses = _forward_poses(num_frames)
+    vehicle_poses = camera_poses @ np.linalg.inv(T_vehicle_cam)
+    world, box = PlaneWorld(camera_poses[0]), MovingBox(camera_poses[0])
+    for k, pose in enumerate(camera_poses):
+        image = world.render(FOLDER_K, pose, FOLDER_SIZE)
+        depth = _plane_depth(FOLDER_K, pose, world, FOLDER_SIZE)
+        board, mask = box.render(FOLDER_K, pose, FOLDER_SIZE, k)
+        origin = box.board.origin
+        box.board.origin = origin + k * box.step
+        board_depth = _plane_depth(FOLDER_K, pose, box.board, FOLDER_SIZE)
+        box.board.origin = origin
+        image, depth = np.where(mask, board, image), np.where(mask, board_depth, depth)
+        (folder / "images").mkdir(parents=True, exist_ok=True)
+        assert cv2.imwrite(str(folder / "images" / f"{k:06d}.jpg"),
+                           cv2.cvtColor(image, cv2.COLOR_GRAY2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, 95])
+        (folder / "depth").mkdir(exist_ok=True)
+        save_depth_png(folder / "depth" / f"{k:06d}.png", depth, DEPTH_SCALE)
+        _write_png(folder / "masks" / f"{k:06d}.png", (mask * 7).astype(np.uint16))
+    write_tum(folder / "vehicle_poses.txt", 1.5e9 + 0.1 * np.arange(num_frames), vehicle_poses)
+    (folder / "instances.json").write_text(json.dumps(
+        {"7": {"track": "abc", "type": 1, "max_speed": 3.0, "is_moving": True,
+               "size": [3.0, 2.0, 0.1]}}))
+    boxes = {}
+    for k in range(num_frames):
+        T_world_box = camera_poses[0].copy()
+        T_world_box[:3, 3] = box.board.origin + k * box.step + 75 * box.board.ex + \
+            50 * box.board.ey
+        boxes[str(k)] = {"7": T_world_box.reshape(-1).tolist()}
+    (folder / "boxes.json").write_text(json.dumps(boxes))
+    (folder / "calib.json").write_text(json.dumps(
+        {"K": FOLDER_K.tolist(), "image_size": list(FOLDER_SIZE),
+         "T_vehicle_cam": T_vehicle_cam.tolist(), "camera": "FRONT", "depth_scale": DEPTH_SCALE,
+         "speed_threshold": 1.0}))
+    return camera_poses
+
+
+def test_waymo_converted_layout_labels_with_box_truth_and_trains(tmp_path):
+    from datamodules.waymo import WaymoDataModule
+    from dg_plugin.labels import load_pair_arrays
+
+    root = tmp_path / "waymo"
+    camera_poses = make_waymo_segment(root / "training" / "segment-1")
+    make_waymo_segment(root / "validation" / "segment-2")
+    module = WaymoDataModule(str(root), str(tmp_path / "cache"), stride=4)
+    assert module.split_names("train") == ["training/segment-1"]
+    assert module.split_names("test") == ["validation/segment-2"]
+    [(_, seq)] = module.raw_sequences("train")
+    np.testing.assert_allclose(seq.poses, camera_poses, atol=1e-9)
+    assert seq.right_paths is None and seq.baseline == 0.0
+    metrics = _train(["data=waymo", f"data.root={root}", "data.stride=4"], tmp_path)
+    assert np.isfinite(metrics["train/loss"])
+    labels = tmp_path / "cache" / "waymo" / "labels"
+    test_pairs = sorted((labels / "validation__segment-2").rglob("*.npz"))
+    assert test_pairs and all(p.name.startswith("temporal_") for p in test_pairs)
+    for path in test_pairs:
+        pair = load_pair_arrays(path)
+        on_board = pair["instance0"] == 7
+        assert bool(pair["has_moving_gt"])
+        assert (pair["moving_gt0"] == on_board).all() and on_board.any()
+        assert (pair["gt_matches0"][~on_board] >= 0).sum() > 10
+
+
+def test_waymo_axes_conversion_projects_forward_points_to_the_principal_point():
+    from tools.waymo_convert import project_points, waymo_camera_to_opencv
+
+    # A Waymo camera 2 m ahead of the vehicle origin, yawed 90 degrees left (looking along +y).
+    T_vehicle_waymo_cam = np.eye(4)
+    T_vehicle_waymo_cam[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    T_vehicle_waymo_cam[:3, 3] = [2.0, 0.0, 1.0]
+    T = waymo_camera_to_opencv(T_vehicle_waymo_cam)
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
+    K = np.array([[1000.0, 0, 960], [0, 1000.0, 640], [0, 0, 1]])
+    points = np.array([[2.0, 10.0, 1.0],   # straight ahead of the camera (vehicle +y)
+                       [1.0, 10.0, 1.0],   # towards the rear = left of a left-looking camera
+                       [2.0, 10.0, 2.0]])  # above
+    pixels, z = project_points(points, T, K)
+    np.testing.assert_allclose(z, [10.0, 10.0, 10.0])
+    np.testing.assert_allclose(pixels[0], [960, 640])
+    np.testing.assert_allclose(pixels[1], [860, 640])  # image x grows to the right
+    np.testing.assert_allclose(pixels[2], [960, 540])   # image y grows downwards
+
+
+def test_waymo_moving_masks_from_boxes_over_the_speed_threshold():
+    from tools.waymo_convert import R_WAYMO_OPENCV, box_corners, box_speed, \
+        boxes_to_instance_mask, lidar_depth_image
+
+    corners = box_corners([10.0, 0.0, 1.0], 4.0, 2.0, 1.5, np.pi / 2)
+    # Heading 90 degrees: the 4 m length lies along the vehicle y axis.
+    np.testing.assert_allclose(corners.min(0), [9.0, -2.0, 0.25])
+    np.testing.assert_allclose(corners.max(0), [11.0, 2.0, 1.75])
+    assert box_speed(3.0, 4.0) == 5.0 and box_speed(0.1, 0.0) < 1.0
+    T_vehicle_cam = np.eye(4)
+    T_vehicle_cam[:3, :3] = R_WAYMO_OPENCV
+    T_vehicle_cam[:3, 3] = [0.0, 0.0, 1.0]
+    K = np.array([[100.0, 0, 100], [0, 100.0, 50], [0, 0, 1]])
+    near = box_corners([9.0, 0.0, 1.0], 2.0, 2.0, 2.0, 0.0)     # faces at x = 8..10
+    far = box_corners([20.0, 0.5, 1.0], 2.0, 6.0, 2.0, 0.0)     # wider, behind it
+    behind = box_corners([-10.0, 0.0, 1.0], 2.0, 2.0, 2.0, 0.0)
+    mask = boxes_to_instance_mask([(1, near), (2, far), (3, behind)], T_vehicle_cam, K,
+                                  (200, 100))
+    # The near box covers the image centre (y in +-1 m at 8 m: x in 100 -+ 12.5 px); the far
+    # one (y in [-2.5, 3.5] m at 19 m: x in [81.6, 113.2] px) shows only left of it; the box
+    # behind the camera nowhere.
+    assert mask[50, 100] == 1 and mask[50, 90] == 1 and mask[50, 110] == 1
+    assert mask[50, 84] == 2 and mask[50, 80] == 0 and mask[50, 150] == 0 and 3 not in mask
+    # LiDAR depth: nearest point per pixel, holes filled within the radius only.
+    points = np.array([[10.0, 0.0, 1.0], [20.0, 0.0, 1.0], [10.0, -5.0, 1.0]])
+    depth = lidar_depth_image(points, T_vehicle_cam, K, (200, 100), fill_radius=1)
+    assert depth[50, 100] == pytest.approx(10.0) and depth[51, 101] == pytest.approx(10.0)
+    assert np.isnan(depth[50, 103]) and depth[50, 150] == pytest.approx(10.0)

@@ -251,6 +251,7 @@ class RectifiedStereo:
         image_size: (W, H).
         R_rect_cam0: ``(3, 3)`` rotation from the raw left camera into the rectified one
             (``X_rect = R X_cam0``); a rectified left pose is ``T_world_cam0 @ [R^T 0; 0 1]``.
+        R_rect_cam1: the same for the right camera.
         maps0, maps1: ``cv2.remap`` maps ``(map_x, map_y)`` of the left and right images.
     """
 
@@ -258,6 +259,7 @@ class RectifiedStereo:
     baseline: float
     image_size: tuple[int, int]
     R_rect_cam0: np.ndarray
+    R_rect_cam1: np.ndarray
     maps0: tuple[np.ndarray, np.ndarray]
     maps1: tuple[np.ndarray, np.ndarray]
 
@@ -302,7 +304,7 @@ def rectify_fisheye_stereo(cam0: KalibrCamera, cam1: KalibrCamera,
         raise ValueError(f"{cam1.name} is not to the right of {cam0.name} after rectification "
                          f"(baseline {baseline:.4f} m); swap the cameras")
     return RectifiedStereo(np.asarray(P0[:3, :3], np.float64), baseline, tuple(size),
-                           np.asarray(R0, np.float64), maps0, maps1)
+                           np.asarray(R0, np.float64), np.asarray(R1, np.float64), maps0, maps1)
 
 
 # data=folder calib.yaml -----------------------------------------------------------------------
