@@ -1,0 +1,121 @@
+"""vo.py: the Hydra entry point end to end on tiny graded street sequences, and the table."""
+
+from __future__ import annotations
+
+import copy
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import open_dict
+
+from dg_plugin.io.poses import read_tum
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["data.image_size=[480,240]", "sequence_options={num_frames: 5}", "depth.name=gt"]
+
+
+def compose_vo(overrides: list[str], tmp_path: Path):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="vo", overrides=overrides, return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.paths.root_dir = str(ROOT)
+        cfg.paths.output_dir = str(tmp_path / "run")
+        cfg.paths.log_dir = str(tmp_path / "logs")
+        cfg.paths.cache_dir = str(tmp_path / "cache")
+        cfg.hydra.runtime.output_dir = str(tmp_path / "run")
+        cfg.hydra.job.num = 0
+    HydraConfig().set_config(cfg)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def mnn_run(tmp_path_factory):
+    from vo import vo
+
+    tmp_path = tmp_path_factory.mktemp("vo")
+    cfg = compose_vo(["model=mnn"] + SMALL, tmp_path)
+    return vo(cfg), tmp_path / "run", cfg
+
+
+def test_vo_writes_metrics_trajectories_and_plots(mnn_run):
+    report, run_dir, cfg = mnn_run
+    names = ["street_low", "street_medium", "street_high"]
+    assert list(report["sequences"]) == names
+    assert json.loads((run_dir / "vo_metrics.json").read_text()) == report
+    shares = [report["sequences"][n]["dynamic_share"] for n in names]
+    assert shares[0] < shares[1] < shares[2]
+    assert report["sequences"]["street_high"]["dynamic_label"] == "high"
+    for name in names:
+        metrics = report["sequences"][name]
+        assert metrics["ate_4dof"]["rmse"] < 0.05 and metrics["ate_se3"]["rmse"] < 0.05
+        assert metrics["tracking_losses"] == 0 and metrics["num_frames"] == 5
+        assert set(metrics["rpe"]) == {"5", "10", "20", "40"}
+        trajectory = read_tum(run_dir / f"trajectory_{name}.txt")
+        assert len(trajectory.timestamps) == 5
+        np.testing.assert_allclose(np.diff(trajectory.timestamps), 0.1, atol=1e-9)
+        # The estimate starts at the ground truth's first pose (the anchor).
+        seq = dict(cfg_sequences(cfg))[name]
+        np.testing.assert_allclose(trajectory.poses[0], seq.frame(0).T_world_cam, atol=1e-9)
+        np.testing.assert_allclose(trajectory.poses[-1][:3, 3], seq.frame(4).T_world_cam[:3, 3],
+                                   atol=0.1)
+    picture = cv2.imread(str(run_dir / "trajectories.png"))
+    assert picture.shape == (28 + 420, 3 * 420, 3)
+    assert cv2.imread(str(run_dir / "rpe.png")).shape == (420, 640, 3)
+    assert not (run_dir / "vo_comparison.md").exists()  # single run: no table
+
+
+def cfg_sequences(cfg):
+    import hydra
+
+    return hydra.utils.instantiate(cfg.data, _convert_="all").raw_sequences(
+        "test", num_frames=5)
+
+
+def test_learned_matcher_without_checkpoint_is_refused_with_the_fix(tmp_path):
+    from vo import vo
+
+    with pytest.raises(ValueError, match="ckpts.lightglue"):
+        vo(compose_vo(["model=lightglue"] + SMALL, tmp_path))
+    with pytest.raises(FileNotFoundError, match="missing.ckpt"):
+        vo(compose_vo(["model=lightglue", "ckpt_path=missing.ckpt"] + SMALL, tmp_path))
+
+
+def test_comparison_table_has_one_row_per_sequence_and_model(mnn_run, tmp_path):
+    from vo import write_comparison
+
+    report, _, _ = mnn_run
+    other = copy.deepcopy(report)
+    other["model"] = "dynamicglue"
+    for metrics in other["sequences"].values():
+        metrics["ate_4dof"]["rmse"] *= 0.5
+    for index, content in enumerate((report, other)):
+        (tmp_path / f"{index}_{content['model']}").mkdir()
+        (tmp_path / f"{index}_{content['model']}" / "vo_metrics.json").write_text(
+            json.dumps(content))
+    table = write_comparison(tmp_path).read_text().splitlines()
+    rows = [line for line in table if line.startswith("| street_")]
+    assert len(rows) == 6
+    assert [r.split(" | ")[2] for r in rows] == ["dynamicglue", "mnn"] * 3
+    assert rows[0].startswith("| street_high | high (")
+    assert all(" | -50% | " in r for r in rows if "dynamicglue" in r)
+    assert all(" | n/a | " in r for r in rows if "| mnn |" in r)
+
+
+@pytest.mark.slow
+def test_multirun_writes_the_comparison_in_the_sweep_folder(tmp_path):
+    command = [sys.executable, "vo.py", "-m", "model=mnn,mnn_ratio", *SMALL,
+               f"paths.cache_dir={tmp_path / 'cache'}", f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+    subprocess.run(command, cwd=ROOT, check=True, capture_output=True, timeout=600)
+    table = (tmp_path / "sweep" / "vo_comparison.md").read_text()
+    assert table.count("| street_") == 6 and "| mnn_ratio |" in table
+    for job in ("0_mnn", "1_mnn_ratio"):
+        assert (tmp_path / "sweep" / job / "trajectories.png").is_file()
