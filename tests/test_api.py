@@ -202,49 +202,64 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.rad2deg(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
-def render_two_plane_pair(folder: Path) -> tuple[Path, Path, np.ndarray, np.ndarray]:
-    """Two frames of two textured fronto-parallel planes (depth 4 m left, 8 m right).
+def render_street_pair(folder: Path, gap: int = 3) -> tuple[Path, Path, np.ndarray, np.ndarray,
+                                                           np.ndarray, tuple[float, float]]:
+    """Frames 0 and ``gap`` of a rendered street (dg_plugin.sim: moving cars, pedestrians) as
+    PNGs, with the ground-truth ``X_cam1 = R X_cam0 + t``, ``K`` and the timestamps."""
+    from dg_plugin.sim import StreetConfig, render_sequence
 
-    Frame 1 maps each plane through its homography ``K (R + t n^T / d) K^-1`` with
-    ``X_cam1 = R X_cam0 + t``; the near plane occludes the far one. Two depths keep the
-    essential matrix well posed (one plane would be a degenerate configuration).
-    TODO(street renderer issue): render street frames with moving cars instead.
-    """
-    from skimage import data
-
-    width, height = 640, 480
-    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-    R = cv2.Rodrigues(np.deg2rad([2.0, 5.0, 0.0]))[0]
-    t = np.array([-0.4, 0.05, 0.1])
-    near = cv2.resize(cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR), (width, height))
-    far = cv2.resize(cv2.cvtColor(data.coffee(), cv2.COLOR_RGB2BGR), (width, height))
-    near_mask0 = np.zeros((height, width), np.uint8)
-    near_mask0[:, : width // 2] = 255
-    frame0 = np.where(near_mask0[..., None] > 0, near, far)
-
-    def plane_homography(depth: float) -> np.ndarray:
-        return K @ (R + np.outer(t, [0.0, 0.0, 1.0]) / depth) @ np.linalg.inv(K)
-
-    near1 = cv2.warpPerspective(near, plane_homography(4.0), (width, height))
-    far1 = cv2.warpPerspective(far, plane_homography(8.0), (width, height))
-    near_mask1 = cv2.warpPerspective(near_mask0, plane_homography(4.0), (width, height))
-    frame1 = np.where(near_mask1[..., None] > 127, near1, far1)
+    sequence = render_sequence(StreetConfig(seed=0, num_frames=gap + 1, image_size=(640, 320)))
+    frame0, frame1 = sequence.frame(0), sequence.frame(gap)
+    T_1_0 = np.linalg.inv(frame1.T_world_cam) @ frame0.T_world_cam
     paths = folder / "frame0.png", folder / "frame1.png"
     for path, frame in zip(paths, (frame0, frame1)):
-        cv2.imwrite(str(path), frame)
-    return paths[0], paths[1], R, t
+        cv2.imwrite(str(path), frame.image_left)
+    return (paths[0], paths[1], T_1_0[:3, :3], T_1_0[:3, 3], sequence.K,
+            (frame0.timestamp, frame1.timestamp))
 
 
-def test_match_pair_example_recovers_the_rotation(tmp_path):
-    path0, path1, R, t = render_two_plane_pair(tmp_path)
+def test_match_pair_example_recovers_the_pose_of_street_frames(tmp_path):
+    path0, path1, R, t, K, (t0, t1) = render_street_pair(tmp_path)
     spec = importlib.util.spec_from_file_location("match_pair", ROOT / "examples" / "match_pair.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
     out = tmp_path / "matches.png"
-    result = example.main([str(path0), str(path1), "--K", "500,500,320,240", "--matcher", "mnn",
-                           "--max-keypoints", "1000", "--out", str(out)])
+    result = example.main([str(path0), str(path1), "--K",
+                           f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}", "--matcher", "mnn",
+                           "--t0", str(t0), "--t1", str(t1), "--out", str(out)])
     assert result["inliers"].sum() >= 100
-    assert rotation_angle_deg(result["R"].T @ R) < 1.0
-    assert np.dot(result["t"], t / np.linalg.norm(t)) > np.cos(np.deg2rad(5.0))
+    assert rotation_angle_deg(result["R"].T @ R) < 0.5
+    assert np.dot(result["t"], t / np.linalg.norm(t)) > np.cos(np.deg2rad(2.0))
     picture = cv2.imread(str(out))
-    assert picture is not None and picture.shape == (480, 1280, 3)
+    assert picture is not None and picture.shape == (320, 1280, 3)
+
+
+# The committed tiny model (tools/make_tiny_model.py) ------------------------------------------
+
+TINY = ROOT / "tests" / "fixtures" / "tiny_dynamicglue"
+
+
+def test_committed_tiny_model_still_loads_and_gives_its_matches():
+    """Fails when a change breaks models exported by an earlier version (format or function)."""
+    from safetensors.torch import load_file
+
+    assert sum(path.stat().st_size for path in TINY.iterdir()) < 1_000_000
+    matcher = dg_plugin.load_matcher(TINY)
+    assert matcher.name == "dynamicglue" and matcher.version == "0.1.0"
+    inputs, expected = load_file(str(TINY / "fixed_input.safetensors")), load_file(
+        str(TINY / "expected.safetensors"))
+    pair = {f"image{side}": {"keypoints": inputs[f"keypoints{side}"],
+                             "descriptors": inputs[f"descriptors{side}"],
+                             "image_size": inputs[f"image_size{side}"],
+                             "timestamp": inputs[f"t{side}"], "K": inputs[f"K{side}"]}
+            for side in "01"}
+    out = matcher(pair)
+    assert torch.equal(out["matches0"], expected["matches0"])
+    assert torch.equal(out["matches1"], expected["matches1"])
+    torch.testing.assert_close(out["matching_scores0"], expected["matching_scores0"], rtol=0,
+                               atol=1e-5)
+    # The stored matches are a trained model's: most of them are labelled correct.
+    matched = expected["matches0"] > -1
+    assert int(matched.sum()) >= 20
+    correct = (expected["matches0"] == inputs["gt_matches0"]) & matched
+    assert int(correct.sum()) >= 0.7 * int(matched.sum())
