@@ -169,3 +169,23 @@ def test_wrong_descriptor_dim_names_the_field(street_pairs, small_exported):
     pair["image0"]["descriptors"] = pair["image0"]["descriptors"][:, :64]
     with pytest.raises(ValueError, match=r"image0\['descriptors'\] must have shape \(600, 128\)"):
         onnx_matcher(pair)
+
+
+def test_committed_tiny_model_exports_to_the_same_matches(tmp_path):
+    from safetensors.torch import load_file
+
+    from tests.test_api import TINY
+
+    dg_plugin.export_matcher(TINY, tmp_path, onnx=True)
+    inputs = load_file(str(TINY / "fixed_input.safetensors"))
+    expected = load_file(str(TINY / "expected.safetensors"))
+    pair = {f"image{side}": {"keypoints": inputs[f"keypoints{side}"],
+                             "descriptors": inputs[f"descriptors{side}"],
+                             "timestamp": float(inputs[f"t{side}"]), "K": inputs[f"K{side}"]}
+            for side in "01"}
+    out = OnnxMatcher(tmp_path / "dynamicglue.onnx")(pair)
+    assert int((expected["matches0"] > -1).sum()) > 0
+    assert torch.equal(out["matches0"], expected["matches0"])
+    assert torch.equal(out["matches1"], expected["matches1"])
+    torch.testing.assert_close(out["matching_scores0"], expected["matching_scores0"], rtol=0,
+                               atol=1e-4)
