@@ -89,9 +89,12 @@ def make_labels(cfg: DictConfig) -> dict[str, Any]:
     items = list(datamodule.sequences())
     generation_s = time.perf_counter() - start
     start = time.perf_counter()
-    quality = quality_report(items, datamodule.features_fn,
-                             {"gt": GroundTruthDepth(), "sgbm": SGBMDepth()},
-                             getattr(datamodule, "label_config", LabelConfig()))
+    quality = {}
+    # Real datasets (has_ground_truth False) have no exact depth to measure the labels against.
+    if getattr(datamodule, "has_ground_truth", True):
+        quality = quality_report(items, datamodule.features_fn,
+                                 {"gt": GroundTruthDepth(), "sgbm": SGBMDepth()},
+                                 getattr(datamodule, "label_config", LabelConfig()))
     report = {
         "data": cfg.data.get("_target_"),
         "num_sequences": len(items),

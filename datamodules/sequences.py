@@ -469,6 +469,12 @@ class SequenceDataModule(PairDataModule):
                              f"(expected {self.root_help()})")
         self._labelled = labelled
 
+    @property
+    def report_path(self) -> Path:
+        """Where make_labels.py writes its report (pair counts; no quality without truth)."""
+        key = config_key([str(self.root.resolve()), dict(self.hparams)])
+        return self.cache_root / "reports" / f"{key}.json"
+
     def sequences(self) -> list[SequenceLabels]:
         """Every labelled sequence of every split (prepares the cache first)."""
         self.prepare_data()

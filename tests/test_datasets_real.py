@@ -499,3 +499,107 @@ def test_waymo_moving_masks_from_boxes_over_the_speed_threshold():
     depth = lidar_depth_image(points, T_vehicle_cam, K, (200, 100), fill_radius=1)
     assert depth[50, 100] == pytest.approx(10.0) and depth[51, 101] == pytest.approx(10.0)
     assert np.isnan(depth[50, 103]) and depth[50, 150] == pytest.approx(10.0)
+
+
+# Cheap checks (no training) -------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["tum4seasons", "hilti", "waymo", "folder"])
+def test_missing_root_says_what_is_expected_where_to_download_and_that_street_works(
+        name, tmp_path):
+    import hydra
+
+    from tests.conftest import compose_train
+
+    cfg = compose_train([f"data={name}", f"paths.cache_dir={tmp_path}"], tmp_path)
+    # Hydra wraps the datamodule's FileNotFoundError, keeping its message.
+    with pytest.raises(Exception) as error:
+        hydra.utils.instantiate(cfg.data, _convert_="all")
+    message = str(error.value)
+    assert "data.root is not set" in message and "data=street" in message and "offline" in message
+    if name == "tum4seasons":
+        assert "https://www.4seasons-dataset.com" in message and "recording_" in message
+    cfg = compose_train([f"data={name}", f"data.root={tmp_path / 'nope'}",
+                         f"paths.cache_dir={tmp_path}"], tmp_path)
+    with pytest.raises(Exception, match="nope does not exist"):
+        hydra.utils.instantiate(cfg.data, _convert_="all")
+
+
+def test_registry_and_configs_name_the_real_datamodules(tmp_path):
+    from dg_plugin import registry
+    from tests.conftest import compose_train
+
+    expected = {"tum4seasons": (37, "TUM4SeasonsDataModule"), "hilti": (13, "HiltiDataModule"),
+                "waymo": (5, "WaymoDataModule"), "folder": (10, "FolderDataModule")}
+    for name, (stride, cls) in expected.items():
+        assert registry.get_datamodule_class(name).__name__ == cls
+        cfg = compose_train([f"data={name}"], tmp_path)
+        assert cfg.data.stride == stride and cfg.data.min_covisible == 10
+        assert cfg.data._target_.endswith(cls)
+
+
+def test_tum4seasons_okvis2_poses_landmark_pairs_and_keyframe_depth(four_seasons, tmp_path):
+    """OKVIS2 IMU poses moved to the rectified cam0 equal result.txt's; landmark pair selection
+    uses c shared landmarks at the paper's s = 37; KeyFrameData gives sparse depth 1/idepth."""
+    from datamodules.tum4seasons import TUM4SeasonsDataModule
+    from dg_plugin.io.calib import read_kalibr_camchain, rectify_fisheye_stereo
+    from dg_plugin.io.poses import read_4seasons_keyframe, write_okvis_csv
+
+    root = tmp_path / "tree"
+    shutil.copytree(four_seasons, root)
+    folder = root / f"recording_{RECORDING}"
+    vio = TUM4SeasonsDataModule(str(root), str(tmp_path / "cache"), max_frames=46)
+    [(_, seq_vio)] = vio.raw_sequences("train")
+    cameras = read_kalibr_camchain(root / "calibration" / "camchain.yaml")
+    R = np.eye(4)
+    R[:3, :3] = rectify_fisheye_stereo(cameras["cam0"], cameras["cam1"]).R_rect_cam0
+    have = np.isfinite(seq_vio.poses).all(axis=(1, 2))
+    imu = seq_vio.poses[have] @ R @ cameras["cam0"].T_cam_imu
+    stamps = np.round(seq_vio.timestamps[have] * 1e9).astype(np.int64)
+    write_okvis_csv(folder / "okvis2" / "trajectory.csv", stamps, imu)
+    # Landmarks: frame k sees ids k .. k + 39, so frames 37 apart share 3 and 10 apart 30.
+    lines = []
+    for state, stamp in enumerate(stamps):
+        lines.append(f"VERTEX_SE3:QUAT_TIME {state} 0 0 0 0 0 0 1 {stamp}")
+        frame = int(np.flatnonzero(have)[state])
+        lines += [f"EDGE_OBS {state} 0 {i} {frame + i} 1.0 2.0 1 0 0 1" for i in range(40)]
+    (folder / "okvis2" / "final_map.g2o").write_text("\n".join(lines) + "\n")
+
+    okvis = TUM4SeasonsDataModule(str(root), str(tmp_path / "cache"), max_frames=46,
+                                  poses="okvis2", pair_selection="landmarks",
+                                  min_covisible=3, stereo_fraction=0.0)
+    [(_, seq)] = okvis.raw_sequences("train")
+    np.testing.assert_allclose(seq.poses[have], seq_vio.poses[have], atol=1e-6)
+    pairs = okvis.select_pairs(seq)
+    expected = [(i, i + 37) for i in range(46 - 37) if have[i] and have[i + 37]]
+    assert [(p.index0, p.index1) for p in pairs] == expected and expected
+    okvis.hparams.min_covisible = 4
+    assert okvis.select_pairs(seq) == []
+
+    sparse = TUM4SeasonsDataModule(str(root), str(tmp_path / "cache"), max_frames=46,
+                                   depth="keyframes")
+    [(_, seq)] = sparse.raw_sequences("train")
+    keyframe = read_4seasons_keyframe(folder / "KeyFrameData" /
+                                      "KeyFrame_1602074877390449152.txt")
+    depth = seq.frame(1).depth  # frame 1 is that keyframe
+    u, v, idepth = keyframe["points"][0]
+    assert depth[int(v), int(u)] == pytest.approx(1.0 / idepth, rel=1e-5)
+    assert np.isfinite(depth).sum() == len(np.unique(keyframe["points"][:, :2], axis=0))
+    assert np.isnan(seq.frame(0).depth).all()  # not a keyframe
+
+
+def test_tum4seasons_missing_image_and_bad_result_line_name_the_file(four_seasons, tmp_path):
+    from datamodules.tum4seasons import TUM4SeasonsDataModule
+
+    module = TUM4SeasonsDataModule(str(four_seasons), str(tmp_path / "cache"))
+    [(_, seq)] = module.raw_sequences("train")
+    assert seq.num_frames == 10030
+    with pytest.raises(FileNotFoundError, match=r"undistorted_images/cam0/\d+\.png does not"):
+        seq.frame(100)
+    root = tmp_path / "tree"
+    shutil.copytree(FIXTURE, root)
+    result = root / f"recording_{RECORDING}" / "result.txt"
+    lines = result.read_text().splitlines()
+    lines[41] = lines[41].rsplit(" ", 1)[0]
+    result.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match=r"result.txt, line 42: expected 8 values"):
+        TUM4SeasonsDataModule(str(root), str(tmp_path / "cache")).raw_sequences("train")

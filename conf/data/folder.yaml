@@ -3,7 +3,7 @@
 # optional depth/ and masks/). data.root is one sequence folder or a folder of them.
 #   python train.py data=folder data.root=/data/my_drives data.test_sequences=[drive_07]
 _target_: datamodules.folder.FolderDataModule
-root: ???                       # a sequence folder, or a folder of sequence folders
+root: null                      # a sequence folder, or a folder of sequence folders
 cache_dir: ${paths.cache_dir}   # labels land in <cache_dir>/folder/
 features: ${features}           # the extractor config (conf/features/<name>.yaml)
 descriptor_dim: ${features.descriptor_dim}  # descriptor size; the models' input_dim follows it

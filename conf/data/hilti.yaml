@@ -2,7 +2,7 @@
 # OpenCV's fisheye model from a Kalibr camchain, poses from a TUM file; paper stride s = 13.
 #   python train.py data=hilti data.root=/data/hilti2022 data.test_sequences=[exp21_outside_building]
 _target_: datamodules.hilti.HiltiDataModule
-root: ???                       # folder with <name>.bag, <name>_imu.txt and camchain.yaml
+root: null                      # folder with <name>.bag, <name>_imu.txt and camchain.yaml
 cache_dir: ${paths.cache_dir}   # rectified frames and labels land in <cache_dir>/hilti/
 features: ${features}           # the extractor config (conf/features/<name>.yaml)
 descriptor_dim: ${features.descriptor_dim}  # descriptor size; the models' input_dim follows it

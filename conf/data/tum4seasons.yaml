@@ -4,7 +4,7 @@
 # Without masks/ folders nothing is excluded as moving: a loud warning, and pairs.json records
 # masks: false.
 _target_: datamodules.tum4seasons.TUM4SeasonsDataModule
-root: ???                       # folder with recording_<date>/ folders and calibration/
+root: null                      # folder with recording_<date>/ folders and calibration/
 cache_dir: ${paths.cache_dir}   # labels land in <cache_dir>/tum4seasons/
 features: ${features}           # the extractor config (conf/features/<name>.yaml)
 descriptor_dim: ${features.descriptor_dim}  # descriptor size; the models' input_dim follows it

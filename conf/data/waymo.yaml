@@ -3,7 +3,7 @@
 # waymo-open-dataset, not a dependency). Front camera, LiDAR depth, moving flags from 3D boxes.
 #   python train.py data=waymo data.root=/data/waymo_dg train=false ckpt_path=<ckpt>
 _target_: datamodules.waymo.WaymoDataModule
-root: ???                       # folder of converted segments (e.g. training/, validation/)
+root: null                      # folder of converted segments (e.g. training/, validation/)
 cache_dir: ${paths.cache_dir}   # labels land in <cache_dir>/waymo/
 features: ${features}           # the extractor config (conf/features/<name>.yaml)
 descriptor_dim: ${features.descriptor_dim}  # descriptor size; the models' input_dim follows it
