@@ -46,18 +46,29 @@ def model_name(cfg: DictConfig) -> str:
     return str(cfg.get("model_name") or choice or cfg.model.matcher)
 
 
+def _from_root(cfg: DictConfig, path: Any) -> Path:
+    path = Path(str(path))
+    return path if path.is_absolute() else Path(cfg.paths.root_dir) / path
+
+
 def checkpoint_for(cfg: DictConfig, name: str) -> str | None:
-    """``ckpt_path`` if set, else ``ckpts[name]``; a relative path is taken from ``paths.root_dir``."""
+    """The checkpoint of model choice ``name``: ``ckpt_path``, else ``ckpts[name]``, else the
+    job ``*_<name>`` of the train.py multirun folder ``ckpt_sweep`` (its
+    ``checkpoints/last.ckpt``), else None. Relative paths start at ``paths.root_dir``."""
+    source = "ckpt_path" if cfg.get("ckpt_path") else f"ckpts.{name}"
     path = cfg.get("ckpt_path") or (cfg.get("ckpts") or {}).get(name)
+    if path is None and cfg.get("ckpt_sweep"):
+        jobs = sorted(_from_root(cfg, cfg.ckpt_sweep).glob(f"*_{name}/checkpoints/last.ckpt"))
+        if len(jobs) > 1:
+            raise ValueError(f"ckpt_sweep {cfg.ckpt_sweep} has {len(jobs)} jobs for model={name}: "
+                             f"{', '.join(map(str, jobs))}; pass ckpts.{name}=<file> instead")
+        path, source = (jobs[0] if jobs else None), "ckpt_sweep"
     if path is None:
         return None
-    path = Path(str(path))
-    if not path.is_absolute():
-        path = Path(cfg.paths.root_dir) / path
+    path = _from_root(cfg, path)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} for model={name} does not exist (set by "
-                                f"{'ckpt_path' if cfg.get('ckpt_path') else f'ckpts.{name}'}); "
-                                f"train one first, see docs/vo.md")
+                                f"{source}); train one first, see docs/vo.md")
     return str(path)
 
 

@@ -119,3 +119,17 @@ def test_multirun_writes_the_comparison_in_the_sweep_folder(tmp_path):
     assert table.count("| street_") == 6 and "| mnn_ratio |" in table
     for job in ("0_mnn", "1_mnn_ratio"):
         assert (tmp_path / "sweep" / job / "trajectories.png").is_file()
+
+
+def test_checkpoints_resolve_from_ckpts_or_a_training_sweep(tmp_path):
+    from vo import checkpoint_for
+
+    sweep = tmp_path / "train_sweep"
+    for job in ("0_lightglue", "1_dynamicglue"):
+        (sweep / job / "checkpoints").mkdir(parents=True)
+        (sweep / job / "checkpoints" / "last.ckpt").write_bytes(b"")
+    cfg = compose_vo([f"ckpt_sweep={sweep}", f"ckpts.superglue={sweep}/0_lightglue/checkpoints/"
+                                              f"last.ckpt"], tmp_path)
+    assert checkpoint_for(cfg, "dynamicglue") == str(sweep / "1_dynamicglue/checkpoints/last.ckpt")
+    assert checkpoint_for(cfg, "superglue") == str(sweep / "0_lightglue/checkpoints/last.ckpt")
+    assert checkpoint_for(cfg, "mnn") is None
