@@ -3,27 +3,42 @@ descriptors to matches.
 
     python bench.py                                   # everything, into logs/bench/<timestamp>
     python bench.py --sizes 512 1024 --repeats 3 --matchers dynamicglue kornia_lightglue
-    python bench.py --allocator both                  # also rerun with glibc keeping freed memory
+    python bench.py --inputs random --allocator default   # synthetic inputs, one allocator
 
 Method: one process, a fixed thread count (``torch.set_num_threads``), matchers interleaved per
-size, ``--warmup`` untimed calls, then ``--repeats`` timed calls per matcher (median, p10, p90).
-Weights are random (untrained): the timings are those of the published sizes, not of trained
-models; for kornia's adaptive LightGlue random weights make early stopping and pruning
-meaningless (its confidences are arbitrary), so that row is only indicative.
+size, ``--warmup`` untimed calls (they also absorb ``torch.compile``), then ``--repeats`` timed
+calls per matcher (median, p10, p90). Weights are random (untrained): the timings are those of
+the published sizes (9 layers, d = 256, 4 heads), not of trained models; for kornia's adaptive
+LightGlue random weights make early stopping and pruning meaningless (its confidences are
+arbitrary), so that row is only indicative. DynamicGlue runs as ``fast`` (the eager dense
+fast path), ``compiled`` (the same through ``torch.compile``) and ``pyg`` (PyG's
+``TransformerConv``, the reference).
 
-Inputs: ``dg_plugin.synthetic`` pairs (``data=points`` scenes; street frames are not available),
-``num_points`` set to reach N keypoints per image, then the first N kept (the keypoints are
-shuffled) or random extra keypoints added; D = 256, SuperPoint-like unit descriptors.
+Inputs (``--inputs``): ``street`` (default): three frames of a ``dg_plugin.sim`` street scene at
+1920x960 (SIFT finds about 4900 keypoints there), 128-D RootSIFT from
+``dg_plugin.features.extract``, the ``N`` strongest keypoints per image (as a detector's
+``max_keypoints=N``; padded with the right stereo view's strongest if a view has fewer), with
+static-scene projection labels for the training-step loss. Every learned matcher, kornia's
+LightGlue included, gets ``input_dim=128`` (a linear projection to d = 256). Rendered and
+extracted once into ``--cache`` (atomic write), so reruns start at once. ``random``:
+``dg_plugin.synthetic`` pairs with 256-D descriptors, cut or padded to ``N``.
+
+Allocator (``--allocator``, default ``both``): the run in this process with glibc's defaults,
+then a fresh process (the variables are read at start-up only) with ``MALLOC_MMAP_THRESHOLD_``
+and ``MALLOC_TRIM_THRESHOLD_`` raised so freed memory stays in the heap, for
+``--tuned-matchers`` (default DynamicGlue and kornia's LightGlue, no training table).
 
 Peak memory: the resident set size above the one before the call, sampled every millisecond by a
 thread (``psutil``) during one extra, untimed call, after ``malloc_trim(0)`` has returned the
 allocator's cached free memory (else reused pages hide the growth); on CUDA
-``torch.cuda.max_memory_allocated``.
+``torch.cuda.max_memory_allocated``. CUDA, when present (and not ``--no-cuda``): the same
+inference table in fp32 and bf16 autocast, and the training step in fp32.
 
 Outputs in ``--out``: ``bench.csv`` (``model, variant, device, threads, num_keypoints, median_ms,
-p10_ms, p90_ms, peak_mem_mb, allocator``), ``bench.md`` (tables, the ratio column is kornia
-LightGlue full depth's median over the row's median at the same N and device: > 1 is faster),
-``bench.png`` (log-log time against keypoints).
+p10_ms, p90_ms, peak_mem_mb, allocator``), ``train.csv`` (the same columns), ``bench.md``
+(tables; the ratio column is kornia LightGlue full depth's median over the row's median at the
+same N, device and allocator: > 1 is faster), ``bench.png`` (log-log time against keypoints).
+Defaults skip SuperGlue at 4096 keypoints (``--skip``).
 """
 
 from __future__ import annotations
@@ -49,18 +64,26 @@ import psutil
 import torch
 
 from dg_plugin.batching import collate_pairs
+from dg_plugin.io import atomic_open
 from dg_plugin.synthetic import SceneConfig, generate_pair
 
-DESCRIPTOR_DIM = 256
+DESCRIPTOR_DIM = 256  # every matcher's node width (the published size)
+SIFT_DIM = 128
+# Street frames large enough for SIFT to find more than 4096 keypoints per image (about 4900 at
+# this size, 2700 at 1280x640); three consecutive frames at 10 Hz give the pairs (0, 1), (1, 2).
+STREET_SEED, STREET_FRAMES, STREET_SIZE, STREET_FOCAL = 0, 3, (1920, 960), 1200.0
+STREET_CACHE_VERSION = 1
 # glibc: keep freed memory in the heap instead of returning it to the OS after every large free.
 # 32 MiB is the largest mmap threshold glibc accepts on 64-bit (larger values are ignored).
 TUNED_ALLOCATOR_ENV = {"MALLOC_MMAP_THRESHOLD_": str(32 * 1024 * 1024),
                        "MALLOC_TRIM_THRESHOLD_": str(8 * 1024 ** 3)}
 MATCHERS = ("dynamicglue", "lightglue", "kornia_lightglue", "superglue", "mnn")
-VARIANTS = {"dynamicglue": ("fast", "pyg"), "lightglue": ("full",),
+VARIANTS = {"dynamicglue": ("fast", "compiled", "pyg"), "lightglue": ("full",),
             "kornia_lightglue": ("full", "adaptive"), "superglue": ("default",),
             "mnn": ("default",)}
 TRAIN_MATCHERS = (("dynamicglue", "fast"), ("dynamicglue", "pyg"), ("lightglue", "full"))
+# The tuned-allocator rerun times these by default (the whole zoo twice would not fit 10 min).
+TUNED_MATCHERS = ("dynamicglue", "kornia_lightglue")
 COLUMNS = ("model", "variant", "device", "threads", "num_keypoints", "median_ms", "p10_ms",
            "p90_ms", "peak_mem_mb", "allocator")
 
@@ -91,7 +114,7 @@ def _resize_side(pair: dict[str, Any], side: str, n: int, rng: np.random.Generat
     pair[f"moving{side}"] = torch.cat([pair[f"moving{side}"], torch.zeros(extra, dtype=bool)])
 
 
-def make_pair(n: int, index: int = 0) -> dict[str, Any]:
+def make_random_pair(n: int, index: int = 0) -> dict[str, Any]:
     """A temporal synthetic pair with exactly ``n`` keypoints per image (module docstring)."""
     # About 0.8 keypoints per 3D point are seen per image (plus 20 % extras) in these scenes.
     cfg = SceneConfig(num_points=int(n * 1.3), num_points_jitter=0.0, stereo_fraction=0.0,
@@ -102,6 +125,106 @@ def make_pair(n: int, index: int = 0) -> dict[str, Any]:
     for side in "01":
         _resize_side(pair, side, n, rng)
     return pair
+
+
+def street_cache_path(cache_dir: Path) -> Path:
+    width, height = STREET_SIZE
+    return cache_dir / (f"street_seed{STREET_SEED}_{width}x{height}_{STREET_FRAMES}frames_sift"
+                        f"_v{STREET_CACHE_VERSION}.npz")
+
+
+def street_features(cache_dir: Path) -> dict[str, np.ndarray]:
+    """RootSIFT of the left (and, for padding, right) views of the street frames, with depth and
+    poses; rendered and extracted once, then read from ``cache_dir`` (written atomically)."""
+    path = street_cache_path(cache_dir)
+    if path.exists():
+        try:
+            with np.load(path) as cached:
+                return dict(cached)
+        except (OSError, ValueError) as error:  # a damaged cache is rebuilt, not trusted
+            print(f"bench.py: rebuilding unreadable input cache {path}: {error}", flush=True)
+    from dg_plugin.features import extract
+    from dg_plugin.sim import StreetConfig, render_sequence
+
+    print(f"bench.py: rendering {STREET_FRAMES} street frames {STREET_SIZE} and extracting "
+          f"SIFT (once; cached in {path})", flush=True)
+    seq = render_sequence(StreetConfig(seed=STREET_SEED, num_frames=STREET_FRAMES,
+                                       image_size=STREET_SIZE, focal_length=STREET_FOCAL))
+    arrays: dict[str, np.ndarray] = {"K": seq.K.astype(np.float64),
+                                     "image_size": np.asarray(STREET_SIZE, np.float32)}
+    for index in range(STREET_FRAMES):
+        frame = seq.frame(index)
+        for view, image in (("left", frame.image_left), ("right", frame.image_right)):
+            features = extract(image, "sift", max_keypoints=None)  # strongest first
+            arrays[f"keypoints_{view}{index}"] = features["keypoints"].numpy()
+            arrays[f"descriptors_{view}{index}"] = features["descriptors"].numpy()
+        arrays[f"depth{index}"] = frame.depth.astype(np.float32)
+        arrays[f"T_world_cam{index}"] = frame.T_world_cam
+        arrays[f"timestamp{index}"] = np.float64(frame.timestamp)
+    with atomic_open(path, "wb") as handle:
+        np.savez(handle, **arrays)
+    return arrays
+
+
+def _street_side(features: dict[str, np.ndarray], frame: int, n: int
+                 ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The ``n`` strongest left-view keypoints of ``frame`` (a detector's ``max_keypoints=n``),
+    padded with the strongest right-view ones when the left view has fewer; and the count of
+    left-view keypoints used."""
+    keypoints = features[f"keypoints_left{frame}"][:n]
+    descriptors = features[f"descriptors_left{frame}"][:n]
+    real = keypoints.shape[0]
+    if real < n:
+        keypoints = np.concatenate([keypoints, features[f"keypoints_right{frame}"][:n - real]])
+        descriptors = np.concatenate([descriptors,
+                                      features[f"descriptors_right{frame}"][:n - real]])
+    if keypoints.shape[0] < n:
+        raise ValueError(f"the street frames have {keypoints.shape[0]} SIFT keypoints in frame "
+                         f"{frame}, fewer than the {n} asked for; use --inputs random")
+    return keypoints, descriptors, real
+
+
+def make_street_pair(n: int, index: int, cache_dir: Path) -> dict[str, Any]:
+    """Frames ``(index, index + 1)`` of the street sequence, ``n`` SIFT keypoints per image,
+    128-D RootSIFT, with static-scene projection labels (for the training-step loss)."""
+    from dg_plugin.labels.projection import project_labels
+
+    features = street_features(cache_dir)
+    if not 0 <= index < STREET_FRAMES - 1:
+        raise ValueError(f"street pair index {index} out of range 0..{STREET_FRAMES - 2}")
+    K = features["K"]
+    size = tuple(int(v) for v in features["image_size"])
+    pair: dict[str, Any] = {}
+    sides = []
+    for side, frame in (("0", index), ("1", index + 1)):
+        keypoints, descriptors, real = _street_side(features, frame, n)
+        sides.append((keypoints, real, frame))
+        pair[f"keypoints{side}"] = torch.from_numpy(keypoints.astype(np.float32))
+        pair[f"descriptors{side}"] = torch.from_numpy(descriptors.astype(np.float32))
+        pair[f"image_size{side}"] = torch.tensor(size, dtype=torch.float32)
+        pair[f"K{side}"] = torch.from_numpy(K.astype(np.float32))
+        pair[f"t{side}"] = torch.tensor(float(features[f"timestamp{frame}"]), dtype=torch.float64)
+        pair[f"moving{side}"] = torch.zeros(n, dtype=torch.bool)
+    (keypoints0, real0, frame0), (keypoints1, real1, frame1) = sides
+    T_0to1 = np.linalg.inv(features[f"T_world_cam{frame1}"]) @ features[f"T_world_cam{frame0}"]
+    gt0, gt1 = project_labels(keypoints0[:real0], keypoints1[:real1], features[f"depth{frame0}"],
+                              features[f"depth{frame1}"], K, K, T_0to1, size, size)
+    # Padding (right-view) keypoints are not labelled.
+    pair["gt_matches0"] = torch.from_numpy(np.concatenate([gt0, np.full(n - real0, -2)])).long()
+    pair["gt_matches1"] = torch.from_numpy(np.concatenate([gt1, np.full(n - real1, -2)])).long()
+    pair["T_0to1"] = torch.from_numpy(T_0to1.astype(np.float32))
+    return pair
+
+
+def make_pair(n: int, index: int = 0, inputs: str = "street",
+              cache_dir: Path = Path("logs/bench/cache")) -> dict[str, Any]:
+    """A pair with ``n`` keypoints per image: ``inputs`` ``"street"`` (rendered frames, SIFT,
+    D = 128) or ``"random"`` (:func:`make_random_pair`, D = 256)."""
+    if inputs == "street":
+        return make_street_pair(n, index, cache_dir)
+    if inputs == "random":
+        return make_random_pair(n, index)
+    raise ValueError(f"inputs must be 'street' or 'random', got {inputs!r}")
 
 
 def to_device(data: Any, device: str) -> Any:
@@ -130,23 +253,29 @@ def _no_network():
         socket.socket.connect, kornia.core.download.load_state_dict_from_url = connect, load
 
 
-def build_matcher(model: str, variant: str) -> tuple[torch.nn.Module, Callable[[dict], Any]]:
-    """The matcher at its published default size and a function ``pair -> output``."""
+def build_matcher(model: str, variant: str, input_dim: int = DESCRIPTOR_DIM
+                  ) -> tuple[torch.nn.Module, Callable[[dict], Any]]:
+    """The matcher at its published default size (``d = 256``) and a function ``pair -> output``.
+
+    ``input_dim`` other than 256 gives the learned matchers (kornia's LightGlue included) their
+    linear input projection ``input_dim -> 256``.
+    """
     torch.manual_seed(0)
+    projection = None if input_dim == DESCRIPTOR_DIM else input_dim
     if model == "dynamicglue":
         from dg_plugin.models.dynamicglue import DynamicGlue
-        matcher = DynamicGlue(fast_path=variant)
+        matcher = DynamicGlue(fast_path=variant, input_dim=projection)
         return matcher, matcher
     if model == "lightglue":
         from dg_plugin.models.lightglue import LightGlue
-        matcher = LightGlue(depth_confidence=-1.0, width_confidence=-1.0)
+        matcher = LightGlue(depth_confidence=-1.0, width_confidence=-1.0, input_dim=projection)
         return matcher, matcher
     if model == "kornia_lightglue":
         from kornia.feature import LightGlue as KorniaLightGlue
         adaptive = {"full": dict(depth_confidence=-1.0, width_confidence=-1.0),
                     "adaptive": {}}[variant]
         with _no_network():
-            matcher = KorniaLightGlue(features=None, **adaptive)
+            matcher = KorniaLightGlue(features=None, input_dim=input_dim, **adaptive)
 
         def run(pair: dict[str, Any]) -> Any:
             return matcher({f"image{side}": {
@@ -156,7 +285,7 @@ def build_matcher(model: str, variant: str) -> tuple[torch.nn.Module, Callable[[
         return matcher, run
     if model == "superglue":
         from dg_plugin.models.superglue import SuperGlue
-        matcher = SuperGlue()
+        matcher = SuperGlue(input_dim=projection)
         return matcher, matcher
     if model == "mnn":
         from dg_plugin.models.mnn import MutualNearestNeighbor
@@ -220,20 +349,32 @@ def _autocast(device: str, precision: str):
     return contextlib.nullcontext()
 
 
+def input_dim(args: argparse.Namespace) -> int:
+    return SIFT_DIM if args.inputs == "street" else DESCRIPTOR_DIM
+
+
+def skipped(args: argparse.Namespace, model: str, variant: str, n: int | None = None) -> bool:
+    """``--skip`` entries ``model:variant`` (every size) or ``model:variant@N``."""
+    return (f"{model}:{variant}" in args.skip
+            or (n is not None and f"{model}:{variant}@{n}" in args.skip))
+
+
 def bench_inference(args: argparse.Namespace, device: str, precision: str,
                     allocator: str) -> list[dict[str, Any]]:
     """Median / p10 / p90 / peak memory of every (matcher, variant) at every size."""
     entries = [(model, variant) for model in args.matchers for variant in VARIANTS[model]
-               if f"{model}:{variant}" not in args.skip]
+               if not skipped(args, model, variant)]
     built = {}
     for model, variant in entries:
-        matcher, run = build_matcher(model, variant)
+        matcher, run = build_matcher(model, variant, input_dim(args))
         built[model, variant] = (matcher.to(device).eval(), run)
     rows = []
     for n in args.sizes:
-        pair = to_device(make_pair(n), device)
+        pair = to_device(make_pair(n, 0, args.inputs, args.cache), device)
         calls = {}
         for entry, (matcher, run) in built.items():
+            if skipped(args, *entry, n):
+                continue
             def call(run=run) -> Any:
                 with torch.inference_mode(), _autocast(device, precision):
                     out = run(pair)
@@ -270,11 +411,12 @@ def bench_training(args: argparse.Namespace, device: str, allocator: str
                 if m in args.matchers and f"{m}:{v}" not in args.skip]
     built = {}
     for model, variant in matchers:
-        matcher, _ = build_matcher(model, variant)
+        matcher, _ = build_matcher(model, variant, input_dim(args))
         built[model, variant] = matcher.to(device).train()
     for n in args.train_sizes:
-        batch = to_device(collate_pairs([make_pair(n, index) for index in
-                                         range(args.train_batch)]), device)
+        batch = to_device(collate_pairs([make_pair(n, index % (STREET_FRAMES - 1), args.inputs,
+                                                   args.cache)
+                                         for index in range(args.train_batch)]), device)
         calls = {}
         for entry, matcher in built.items():
             def step(matcher=matcher) -> None:
@@ -310,16 +452,50 @@ def _markdown_table(rows: list[dict[str, Any]], with_ratio: bool) -> list[str]:
     if with_ratio:
         header.append("x kornia LG full")
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    reference = {(r["device"], r["num_keypoints"]): r["median_ms"] for r in rows
-                 if r["model"] == "kornia_lightglue" and r["variant"].startswith("full")
-                 and not r["variant"].endswith("bf16")}
+    # bf16 rows are compared with kornia's bf16 row, fp32 rows with its fp32 row.
+    reference = {(r["device"], r["num_keypoints"], r["variant"].endswith("bf16")): r["median_ms"]
+                 for r in rows
+                 if r["model"] == "kornia_lightglue" and r["variant"].startswith("full")}
     for row in sorted(rows, key=lambda r: (r["num_keypoints"], r["median_ms"])):
         cells = [row["model"], row["variant"], str(row["num_keypoints"]),
                  f"{row['median_ms']:.1f}", f"{row['p10_ms']:.1f}", f"{row['p90_ms']:.1f}",
                  f"{row['peak_mem_mb']:.0f}"]
         if with_ratio:
-            ref = reference.get((row["device"], row["num_keypoints"]))
+            ref = reference.get((row["device"], row["num_keypoints"],
+                                 row["variant"].endswith("bf16")))
             cells.append(f"{ref / row['median_ms']:.2f}" if ref else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+INPUT_NOTES = {
+    "street": (f"street frames rendered by dg_plugin.sim ({STREET_SIZE[0]}x{STREET_SIZE[1]}, "
+               "seed 0, consecutive frames at 10 Hz), OpenCV SIFT with 128-D RootSIFT "
+               "(dg_plugin.features.extract), the N strongest keypoints per image (padded with "
+               "the right view's strongest where the left view has fewer); D=128 for every "
+               "matcher, the learned ones (kornia's LightGlue included) with their linear "
+               "input projection 128 -> 256, so the layers run at d=256."),
+    "random": "dg_plugin.synthetic temporal pairs cut or padded to N keypoints per image, D=256.",
+}
+
+
+def growth_table(rows: list[dict[str, Any]]) -> list[str]:
+    """Median time ratio between consecutive sizes, and peak MB per 1000 keypoints, per matcher."""
+    series: dict[tuple[str, str], dict[int, dict]] = {}
+    for row in rows:
+        series.setdefault((row["model"], row["variant"]), {})[row["num_keypoints"]] = row
+    sizes = sorted({row["num_keypoints"] for row in rows})
+    steps = list(zip(sizes, sizes[1:]))
+    header = (["model", "variant"] + [f"time {b}/{a}" for a, b in steps]
+              + [f"peak MB/1k kp at {n}" for n in sizes])
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for (model, variant), by_size in sorted(series.items()):
+        cells = [model, variant]
+        for a, b in steps:
+            cells.append(f"{by_size[b]['median_ms'] / by_size[a]['median_ms']:.2f}"
+                         if a in by_size and b in by_size else "-")
+        for n in sizes:
+            cells.append(f"{by_size[n]['peak_mem_mb'] / n * 1000:.0f}" if n in by_size else "-")
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -331,15 +507,18 @@ def write_markdown(path: Path, rows: list[dict], train_rows: list[dict],
              f"median of {args.repeats} interleaved repeats after {args.warmup} warm-up(s). "
              "Random (untrained) weights at the published sizes (9 layers, d=256, 4 heads; "
              "SuperGlue 100 Sinkhorn iterations); kornia's adaptive LightGlue with random "
-             "weights stops and prunes arbitrarily, so its row means little. Inputs: "
-             "dg_plugin.synthetic temporal pairs cut or padded to N keypoints per image, D=256. "
+             "weights stops and prunes arbitrarily, so its row means little. "
+             f"Inputs: {INPUT_NOTES[args.inputs]} "
              "Peak MB: RSS above the pre-call RSS after malloc_trim (psutil, 1 ms sampling), CUDA: "
              "max_memory_allocated. 'x kornia LG full': kornia full-depth median / row median "
              "(> 1 is faster).", ""]
     for (device, allocator) in sorted({(r["device"], r["allocator"]) for r in rows}):
         lines += [f"## Inference, {device}, {allocator} allocator", ""]
-        lines += _markdown_table([r for r in rows if r["device"] == device
-                                  and r["allocator"] == allocator], with_ratio=True)
+        subset = [r for r in rows if r["device"] == device and r["allocator"] == allocator]
+        lines += _markdown_table(subset, with_ratio=True)
+        lines += ["", f"Growth per size step (median time ratio; linear = 2.0 per doubling) and "
+                      f"peak memory per 1000 keypoints, {device}, {allocator} allocator:", ""]
+        lines += growth_table(subset)
         lines.append("")
     for (device, allocator) in sorted({(r["device"], r["allocator"]) for r in train_rows}):
         lines += [f"## Training step (forward + loss + backward, batch of "
@@ -456,13 +635,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--warmup", type=int, default=1, help="untimed calls per matcher")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     parser.add_argument("--matchers", nargs="+", default=list(MATCHERS), choices=MATCHERS)
-    parser.add_argument("--skip", nargs="*", default=[],
-                        help="model:variant entries to leave out, e.g. superglue:default")
+    parser.add_argument("--skip", nargs="*", default=["superglue:default@4096"],
+                        help="model:variant entries to leave out at every size, or "
+                             "model:variant@N at one size (default: SuperGlue at 4096, about "
+                             "a minute per call on 2 cores)")
+    parser.add_argument("--inputs", choices=("street", "random"), default="street",
+                        help="street: SIFT (128-D RootSIFT) of rendered street frames, every "
+                             "learned matcher with a 128 -> 256 input projection; random: "
+                             "synthetic points pairs with 256-D descriptors")
+    parser.add_argument("--cache", type=Path, default=Path("logs/bench/cache"),
+                        help="folder of the cached street features")
     parser.add_argument("--train-sizes", type=int, nargs="*", default=[512, 1024],
                         help="keypoints per image of the training-step table; none to skip")
     parser.add_argument("--train-batch", type=int, default=2, help="pairs per training batch")
-    parser.add_argument("--allocator", choices=("default", "tuned", "both"), default="default",
-                        help="tuned: rerun with glibc's mmap / trim thresholds raised")
+    parser.add_argument("--allocator", choices=("default", "tuned", "both"), default="both",
+                        help="tuned: run with glibc's mmap / trim thresholds raised (a fresh "
+                             "process); both: default, then a tuned rerun of --tuned-matchers")
+    parser.add_argument("--tuned-matchers", nargs="+", default=list(TUNED_MATCHERS),
+                        choices=MATCHERS, help="matchers of the tuned rerun of --allocator both")
     parser.add_argument("--no-cuda", action="store_true", help="skip CUDA even when present")
     parser.add_argument("--out", type=Path, default=None,
                         help="run folder, default logs/bench/<timestamp>")
@@ -502,14 +692,15 @@ def main(argv: list[str] | None = None) -> None:
         subprocess.run([sys.executable, __file__, *argv, "--out", str(out)], env=env,
                        check=True)
         return
+    if args.inputs == "street":
+        street_features(args.cache)  # render and extract once, before any timing
     if args.allocator in ("default", "both") or _tuned_env_active():
         rows, train_rows = bench(args)
     if args.allocator == "both":
         tuned_out = out / "tuned"
-        child = [a for a in argv if a != "both"]
-        child_args = [*child[:child.index("--allocator")], "--allocator", "tuned",
-                      *child[child.index("--allocator") + 1:]] if "--allocator" in child else child
-        subprocess.run([sys.executable, __file__, *child_args, "--out", str(tuned_out)],
+        child_args = [*argv, "--allocator", "tuned", "--matchers", *args.tuned_matchers,
+                      "--train-sizes", "--out", str(tuned_out)]  # later options win
+        subprocess.run([sys.executable, __file__, *child_args],
                        env={**os.environ, **TUNED_ALLOCATOR_ENV}, check=True)
         rows += read_csv(tuned_out / "bench.csv")
         if (tuned_out / "train.csv").exists():

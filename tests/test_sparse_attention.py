@@ -6,7 +6,8 @@ from torch_geometric.nn import TransformerConv
 
 from dg_plugin.batching import collate_pairs
 from dg_plugin.models.dynamicglue import DynamicGlue
-from dg_plugin.models.sparse_attention import neighbour_table, supports, transformer_conv
+from dg_plugin.models.sparse_attention import (Workspace, neighbour_table, supports,
+                                                transformer_conv)
 from dg_plugin.synthetic import SceneConfig, generate_pair
 
 DIM, HEADS, EDGE_DIM = 32, 4, 5
@@ -53,6 +54,42 @@ def test_fast_conv_matches_pyg_outputs_and_gradients(edge_dim, shuffle):
     with torch.no_grad():  # the chunked inference path, chunks smaller than the graph
         chunked = transformer_conv(conv, x, table, edge_attr, chunk_size=10)
     torch.testing.assert_close(chunked, expected.detach(), atol=1e-5, rtol=0)
+
+
+def test_one_workspace_serves_layers_of_different_shapes_without_bias():
+    """The chunked inference path reuses its buffers across calls (self layer without edges,
+    cross layer with them, a smaller graph after a larger one) and handles a skip without bias;
+    chunks of 7 do not divide the node counts."""
+    torch.manual_seed(1)
+    plain = TransformerConv(DIM, DIM // HEADS, heads=HEADS, bias=False).eval()
+    with_edges = TransformerConv(DIM, DIM // HEADS, heads=HEADS, edge_dim=EDGE_DIM).eval()
+    workspace = Workspace()
+    for conv, num_nodes, k, edge_dim in ((plain, 61, 5, None), (with_edges, 61, 4, EDGE_DIM),
+                                         (plain, 23, 3, None), (with_edges, 40, 6, EDGE_DIM)):
+        edge_index = regular_graph(num_nodes, k, seed=num_nodes + k)
+        x = torch.randn(num_nodes, DIM)
+        edge_attr = None if edge_dim is None else torch.randn(edge_index.shape[1], edge_dim)
+        with torch.no_grad():
+            expected = conv(x, edge_index, edge_attr)
+            out = transformer_conv(conv, x, neighbour_table(edge_index, num_nodes), edge_attr,
+                                   chunk_size=7, workspace=workspace)
+        torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
+
+
+@pytest.mark.slow
+def test_compiled_conv_matches_pyg():
+    """fast_path='compiled' (torch.compile of the same expression), inference; ~30 s compile."""
+    torch.manual_seed(2)
+    conv = TransformerConv(DIM, DIM // HEADS, heads=HEADS, edge_dim=EDGE_DIM).eval()
+    for num_nodes in (50, 33):  # dynamic shapes: a second size must not need a new function
+        edge_index = regular_graph(num_nodes, 5, seed=num_nodes)
+        x = torch.randn(num_nodes, DIM)
+        edge_attr = torch.randn(edge_index.shape[1], EDGE_DIM)
+        with torch.no_grad():
+            expected = conv(x, edge_index, edge_attr)
+            out = transformer_conv(conv, x, neighbour_table(edge_index, num_nodes), edge_attr,
+                                   compiled=True)
+        torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
 
 
 def test_irregular_graph_has_no_table():

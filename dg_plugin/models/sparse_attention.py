@@ -40,9 +40,12 @@ import torch
 from torch import Tensor
 from torch_geometric.nn import TransformerConv
 
-# Targets per chunk of the CPU inference path: 128 x k=10 rows of keys and values (2 x 256 fp32)
-# are 2.6 MB, about a core's L2. On the 2-core bench machine 64 to 256 were within 10 %.
-CHUNK_SIZE = 128
+# Targets per chunk of the CPU inference path. On an idle 2-core machine 64 targets (keys and
+# values of 64 x k=10 neighbours: 1.3 MB, in a core's L2) were fastest, 256 about 20 % slower;
+# with the cores shared by other jobs (load 11) every parallel op waits for descheduled threads
+# and fewer, larger chunks won instead (4096 targets 4.7x faster than 64, 1024 2.7x). 512 (8
+# chunks at 2 x 2048 keypoints) is the compromise.
+CHUNK_SIZE = 512
 
 
 class NeighbourTable(NamedTuple):

@@ -1,0 +1,172 @@
+"""bench.py: inputs (street cache, cut / pad to N), tables, CSV, allocator rerun, a tiny run."""
+
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import bench  # noqa: E402
+
+
+def fake_features(left: int, right: int, frames: int = 2) -> dict:
+    rng = np.random.default_rng(0)
+    features = {}
+    for frame in range(frames):
+        for view, count in (("left", left), ("right", right)):
+            features[f"keypoints_{view}{frame}"] = rng.uniform(0, 100, (count, 2))
+            # Descriptor row r of a view is filled with r, so its origin is readable.
+            features[f"descriptors_{view}{frame}"] = np.repeat(
+                np.arange(count, dtype=np.float32)[:, None] + (1000 if view == "right" else 0),
+                4, 1)
+    return features
+
+
+def test_street_side_keeps_the_strongest_and_pads_from_the_right_view():
+    features = fake_features(left=5, right=4)
+    keypoints, descriptors, real = bench._street_side(features, 0, 3)
+    assert real == 3 and keypoints.shape == (3, 2)
+    np.testing.assert_array_equal(descriptors[:, 0], [0, 1, 2])  # first = strongest
+    keypoints, descriptors, real = bench._street_side(features, 0, 7)
+    assert real == 5
+    np.testing.assert_array_equal(descriptors[:, 0], [0, 1, 2, 3, 4, 1000, 1001])
+    with pytest.raises(ValueError, match="fewer than the 10"):
+        bench._street_side(features, 0, 10)
+
+
+@pytest.fixture()
+def small_street(monkeypatch, tmp_path):
+    """A 2-frame 240x120 street scene instead of the bench's 1920x960 one."""
+    monkeypatch.setattr(bench, "STREET_SIZE", (240, 120))
+    monkeypatch.setattr(bench, "STREET_FOCAL", 150.0)
+    monkeypatch.setattr(bench, "STREET_FRAMES", 2)
+    return tmp_path / "cache"
+
+
+def test_street_pair_is_cached_and_labels_are_mutual(small_street, monkeypatch):
+    pair = bench.make_pair(40, 0, "street", small_street)
+    assert bench.street_cache_path(small_street).exists()
+    assert not list(small_street.glob("*.tmp"))  # written through a temporary + rename
+    for side in "01":
+        assert pair[f"keypoints{side}"].shape == (40, 2)
+        assert pair[f"descriptors{side}"].shape == (40, bench.SIFT_DIM)
+        # RootSIFT: non-negative, unit L2 norm.
+        assert (pair[f"descriptors{side}"] >= 0).all()
+        torch.testing.assert_close(pair[f"descriptors{side}"].norm(dim=1), torch.ones(40))
+    assert float(pair["t1"] - pair["t0"]) == pytest.approx(0.1)
+    gt0, gt1 = pair["gt_matches0"], pair["gt_matches1"]
+    matched = torch.nonzero(gt0 >= 0).squeeze(1)
+    assert len(matched) > 0
+    assert torch.equal(gt1[gt0[matched]], matched)  # partners point back
+
+    import dg_plugin.sim
+
+    def no_render(*args, **kwargs):
+        raise AssertionError("the cached features should have been read")
+
+    monkeypatch.setattr(dg_plugin.sim, "render_sequence", no_render)
+    again = bench.make_pair(40, 0, "street", small_street)
+    assert torch.equal(again["descriptors0"], pair["descriptors0"])
+
+
+def test_damaged_street_cache_is_rebuilt(small_street):
+    path = bench.street_cache_path(small_street)
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not an npz")
+    pair = bench.make_pair(20, 0, "street", small_street)
+    assert pair["keypoints0"].shape == (20, 2)
+    with np.load(path) as cached:
+        assert "descriptors_left0" in cached
+
+
+def test_random_pair_has_n_keypoints_and_valid_labels():
+    pair = bench.make_pair(100, 0, "random")
+    for side, other in (("0", "1"), ("1", "0")):
+        assert pair[f"keypoints{side}"].shape == (100, 2)
+        assert pair[f"descriptors{side}"].shape == (100, bench.DESCRIPTOR_DIM)
+        gt = pair[f"gt_matches{side}"]
+        assert ((gt >= -2) & (gt < 100)).all()
+    with pytest.raises(ValueError, match="inputs"):
+        bench.make_pair(10, 0, "noise")
+
+
+def row(model, variant, n, median, peak=10.0, device="cpu", allocator="default"):
+    return {"model": model, "variant": variant, "device": device, "threads": 2,
+            "num_keypoints": n, "median_ms": median, "p10_ms": median * 0.9,
+            "p90_ms": median * 1.1, "peak_mem_mb": peak, "allocator": allocator}
+
+
+def test_ratio_column_divides_kornia_full_by_the_row():
+    rows = [row("kornia_lightglue", "full", 512, 300.0), row("dynamicglue", "fast", 512, 75.0),
+            row("kornia_lightglue", "full+bf16", 512, 40.0, device="cuda"),
+            row("dynamicglue", "fast+bf16", 512, 10.0, device="cuda"),
+            row("mnn", "default", 1024, 5.0)]
+    lines = bench._markdown_table(rows, with_ratio=True)
+    cells = {tuple(c.strip() for c in line.split("|")[1:3]): line.split("|")[-2].strip()
+             for line in lines[2:]}
+    assert cells["dynamicglue", "fast"] == "4.00"
+    assert cells["kornia_lightglue", "full"] == "1.00"
+    assert cells["dynamicglue", "fast+bf16"] == "4.00"  # against kornia's bf16 row
+    assert cells["mnn", "default"] == "-"  # no kornia row at 1024
+
+
+def test_growth_table_gives_ratio_per_doubling_and_memory_per_keypoint():
+    rows = [row("dynamicglue", "fast", 1024, 100.0, peak=20.0),
+            row("dynamicglue", "fast", 2048, 210.0, peak=40.0),
+            row("dynamicglue", "fast", 4096, 420.0, peak=80.0)]
+    line = bench.growth_table(rows)[2]
+    assert [c.strip() for c in line.split("|")[3:-1]] == ["2.10", "2.00", "20", "20", "20"]
+
+
+def test_csv_round_trip_has_the_issue_columns(tmp_path):
+    rows = [row("dynamicglue", "fast", 512, 12.3456)]
+    bench.write_csv(tmp_path / "bench.csv", rows)
+    with (tmp_path / "bench.csv").open() as handle:
+        header = next(csv.reader(handle))
+    assert header[:9] == ["model", "variant", "device", "threads", "num_keypoints", "median_ms",
+                          "p10_ms", "p90_ms", "peak_mem_mb"]
+    back = bench.read_csv(tmp_path / "bench.csv")[0]
+    assert back["num_keypoints"] == 512 and back["median_ms"] == pytest.approx(12.346)
+
+
+def test_skip_by_size():
+    args = bench.parse_args([])
+    assert bench.skipped(args, "superglue", "default", 4096)
+    assert not bench.skipped(args, "superglue", "default", 2048)
+    assert not bench.skipped(args, "superglue", "default")  # built, then skipped at 4096
+
+
+def test_tuned_allocator_runs_in_a_child_with_the_glibc_variables(monkeypatch, tmp_path):
+    calls = []
+    monkeypatch.setattr(bench.subprocess, "run",
+                        lambda command, env, check: calls.append((command, env)))
+    for key in bench.TUNED_ALLOCATOR_ENV:
+        monkeypatch.delenv(key, raising=False)
+    bench.main(["--allocator", "tuned", "--out", str(tmp_path)])
+    command, env = calls[0]
+    assert command[1] == bench.__file__
+    for key, value in bench.TUNED_ALLOCATOR_ENV.items():
+        assert env[key] == value
+    assert not (tmp_path / "bench.csv").exists()  # the child writes it
+
+
+def test_tiny_run_writes_csv_markdown_and_plot(tmp_path):
+    bench.main(["--inputs", "random", "--sizes", "64", "--repeats", "1", "--warmup", "0",
+                "--matchers", "dynamicglue", "kornia_lightglue", "mnn",
+                "--skip", "dynamicglue:compiled", "dynamicglue:pyg", "kornia_lightglue:adaptive",
+                "--train-sizes", "64", "--allocator", "default", "--out", str(tmp_path)])
+    rows = bench.read_csv(tmp_path / "bench.csv")
+    assert {(r["model"], r["variant"], r["num_keypoints"]) for r in rows} == {
+        (m, v, n) for m, v in (("dynamicglue", "fast"), ("kornia_lightglue", "full"),
+                               ("mnn", "default")) for n in (64,)}
+    assert all(r["median_ms"] > 0 and r["threads"] == 2 for r in rows)
+    train = bench.read_csv(tmp_path / "train.csv")
+    assert {(r["model"], r["variant"]) for r in train} == {("dynamicglue", "fast")}
+    text = (tmp_path / "bench.md").read_text()
+    assert "x kornia LG full" in text and "Training step" in text and "D=256" in text
+    import cv2
+    image = cv2.imread(str(tmp_path / "bench.png"))
+    assert image is not None and image.shape[0] > 100
