@@ -482,13 +482,14 @@ class SequenceDataModule(PairDataModule):
         return [item for split in SPLITS for item in self._labelled[split]]
 
     def _dataset(self, split: str) -> StreetPairs:
+        if not self.split_names(split):
+            raise ValueError(f"{self.dataset}: the {split} split is empty: none of "
+                             f"{self.hparams[f'{split}_sequences']} is under {self.root} "
+                             f"(sequences there: {', '.join(self.available_sequences())}); set "
+                             f"data.{split}_sequences")
         self.prepare_data()
         assert self._labelled is not None
         items = self._labelled[split]
-        if not items:
-            raise ValueError(f"{self.dataset}: the {split} split is empty: none of "
-                             f"{self.hparams[f'{split}_sequences']} is under {self.root} "
-                             f"(sequences there: {', '.join(self.available_sequences())})")
         paths = [item.label_dir / f"{pair.name}.npz" for item in items for pair in item.pairs]
         if not paths:
             raise ValueError(f"{self.dataset}: the {split} split has no labelled pairs "

@@ -121,17 +121,37 @@ def four_seasons(tmp_path_factory) -> Path:
                               (RECORDING, "2021-05-10_19-15-19"))
 
 
+def test_tum4seasons_default_splits_are_the_papers_and_the_rest_trains(four_seasons, tmp_path,
+                                                                        caplog):
+    from datamodules.tum4seasons import TUM4SeasonsDataModule
+
+    module = TUM4SeasonsDataModule(str(four_seasons), str(tmp_path / "cache"))
+    assert module.available_sequences() == ["2020-10-07_14-47-51", "2021-05-10_19-15-19"]
+    with caplog.at_level(logging.WARNING):
+        assert module.split_names("train") == [RECORDING]
+        assert module.split_names("val") == ["2021-05-10_19-15-19"]
+        assert module.split_names("test") == []
+    assert "2021-01-07_10-49-45" in caplog.text  # a listed recording that is not on disk
+    module.hparams.test_sequences = ["2021-05-*"]
+    assert module.split_names("test") == ["2021-05-10_19-15-19"]
+    assert module.split_names("train") == [RECORDING]
+    with pytest.raises(ValueError, match="the test split is empty"):
+        TUM4SeasonsDataModule(str(four_seasons), str(tmp_path / "cache")).setup("test")
+
+
 def test_tum4seasons_labels_and_trains_fast_dev_run(four_seasons, tmp_path, caplog):
     with caplog.at_level(logging.WARNING):
-        metrics = _train(["data=tum4seasons", f"data.root={four_seasons}", "data.max_frames=16", "data.frame_step=3", "data.stride=12",
-                          "data.test_sequences=[2021-05-10_19-15-19]"],
+        # One recording in every split: labelled once (the default split rule is tested on
+        # the same tree without labelling in test_tum4seasons_default_splits...).
+        metrics = _train(["data=tum4seasons", f"data.root={four_seasons}", "data.max_frames=16",
+                          "data.frame_step=3", "data.stride=12", f"data.train_sequences=[{RECORDING}]",
+                          f"data.val_sequences=[{RECORDING}]", f"data.test_sequences=[{RECORDING}]"],
                          tmp_path)
     assert np.isfinite(metrics["train/loss"])
     assert "NO moving-object masks" in caplog.text
     labels = sorted((tmp_path / "cache" / "tum4seasons" / "labels").rglob("pairs.json"))
-    # val and test share one recording and so one label folder.
-    assert sorted(p.parts[-3] for p in labels) == sorted([RECORDING, "2021-05-10_19-15-19"])
-    index = json.loads(next(p for p in labels if p.parts[-3] == RECORDING).read_text())
+    assert [p.parts[-3] for p in labels] == [RECORDING]
+    index = json.loads(labels[0].read_text())
     assert index["masks"] is False
     # Every 3rd of 46 frames, s = 12: candidates (0, 12) ... (3, 15); selected frames 0 and 1
     # (original frames 0 and 3) have no pose in result.txt, the other two are co-visible.
@@ -220,8 +240,8 @@ def make_folder_sequence(folder: Path, num_frames: int = 10, moving: bool = Fals
 @pytest.fixture(scope="module")
 def folder_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("folder")
-    make_folder_sequence(root / "drive_a", one_column_times=True)
-    make_folder_sequence(root / "drive_b", moving=True, masks=True)
+    make_folder_sequence(root / "drive_a", num_frames=8, one_column_times=True)
+    make_folder_sequence(root / "drive_b", num_frames=8, moving=True, masks=True)
     return root
 
 
@@ -248,6 +268,19 @@ def test_folder_labels_and_trains_and_masks_exclude_the_moving_board(folder_root
         # Static background keypoints do get matches.
         assert (pair["gt_matches0"][~on_board] >= 0).sum() > 10
     assert moved and all(moved)
+    # make_labels.py reuses the cache (no relabelling) and reports counts without quality.
+    from make_labels import make_labels
+    from tests.conftest import compose_train
+
+    stamps = {p: p.stat().st_mtime_ns for p in labels.rglob("*.npz")}
+    cfg = compose_train(["data=folder", f"data.root={folder_root}", "data.stride=4",
+                         "data.val_sequences=[drive_b]", "data.test_sequences=[drive_b]",
+                         f"paths.cache_dir={tmp_path / 'cache'}", "features.max_keypoints=256"],
+                        tmp_path / "labels_run")
+    report = make_labels(cfg)
+    assert report["quality"] == {} and report["num_pairs"] == len(index_a["pairs"]) + 2 * len(
+        index_b["pairs"])
+    assert {p: p.stat().st_mtime_ns for p in labels.rglob("*.npz")} == stamps
 
 
 # Hilti ----------------------------------------------------------------------------------------
@@ -338,16 +371,14 @@ def make_hilti_root(root: Path, name: str, num_frames: int = 8) -> np.ndarray:
     return poses
 
 
-def test_hilti_bag_rectified_poses_recovered_and_trains(tmp_path):
+def test_hilti_bag_rectified_and_poses_recovered(tmp_path):
     from datamodules.hilti import HiltiDataModule
 
     root = tmp_path / "hilti"
-    poses = make_hilti_root(root, "exp01_construction_ground_level")
-    make_hilti_root(root, "exp02_construction_multilevel")
-    module = HiltiDataModule(str(root), str(tmp_path / "cache"),
-                             test_sequences=["exp02_*"])
+    poses = make_hilti_root(root, "exp01_construction_ground_level", num_frames=6)
+    module = HiltiDataModule(str(root), str(tmp_path / "cache"))
     [(name, seq)] = module.raw_sequences("train")
-    assert name == "exp01_construction_ground_level" and seq.num_frames == 8
+    assert name == "exp01_construction_ground_level" and seq.num_frames == 6
     np.testing.assert_allclose(seq.poses, poses, atol=1e-9)
     assert seq.baseline == pytest.approx(0.11, abs=0.005)
     # The rectified image matches the pinhole rendering it was distorted from (inside the
@@ -357,10 +388,27 @@ def test_hilti_bag_rectified_poses_recovered_and_trains(tmp_path):
     inner = np.s_[60:-60, 60:-60]
     error = np.abs(frame.image_left[inner].astype(float) - rendered[inner].astype(float))
     assert np.median(error) < 6.0
+    # A second datamodule finds the rectified frames in the cache.
+    frames = sorted((tmp_path / "cache" / "hilti" / "frames").rglob("*.png"))
+    assert len(frames) == 12
+    stamps = [p.stat().st_mtime_ns for p in frames]
+    HiltiDataModule(str(root), str(tmp_path / "cache")).raw_sequences("train")
+    assert [p.stat().st_mtime_ns for p in frames] == stamps
+
+
+@pytest.mark.slow
+def test_hilti_labels_and_trains_fast_dev_run(tmp_path):
+    root = tmp_path / "hilti"
+    make_hilti_root(root, "exp01_construction_ground_level", num_frames=6)
     metrics = _train(["data=hilti", f"data.root={root}", "data.stride=3",
-                      "data.val_sequences=[exp02_*]", "data.test_sequences=[exp02_*]"],
-                     tmp_path)
+                      "data.val_sequences=[exp01_*]", "data.test_sequences=[exp01_*]",
+                      "data.train_sequences=[exp01_*]"], tmp_path)
     assert np.isfinite(metrics["train/loss"])
+    index = json.loads(next((tmp_path / "cache" / "hilti" / "labels").rglob(
+        "pairs.json")).read_text())
+    assert index["masks"] is False
+    assert [(p["index0"], p["index1"]) for p in index["pairs"] if p["kind"] == "temporal"] == [
+        (0, 3), (1, 4), (2, 5)]
 
 
 # Waymo ----------------------------------------------------------------------------------------
