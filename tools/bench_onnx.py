@@ -1,0 +1,109 @@
+"""CPU latency of DynamicGlue in PyTorch and in onnxruntime, and their agreement, per keypoint count.
+
+::
+
+    python tools/bench_onnx.py [--keypoints 1024 2048] [--repeats 10] [--threads 2]
+
+The model has the default architecture (``conf/model/dynamicglue.yaml``: width 256, 9 layers,
+4 heads, k = 10) with 128-D (SIFT-sized) input descriptors, a fixed random initialisation and
+filter threshold 0 (so that the untrained model returns matches to compare),
+since latency does not depend on the weights. Each pair has uniformly random keypoints in a
+1280x640 image and random unit descriptors, image 1 a noisy copy of image 0's. PyTorch runs
+:func:`dg_plugin.load_matcher` (``fast_path="auto"``, the dense fast path) under
+``torch.no_grad``; onnxruntime runs the graph of ``python -m dg_plugin.export --onnx``. Both get
+``--threads`` threads. Prints the median and min of ``--repeats`` timed calls after one warm-up,
+the ratio, and whether the matches agree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import dg_plugin  # noqa: E402
+from dg_plugin.onnx import OnnxMatcher  # noqa: E402
+
+DEFAULT_CONF = {"descriptor_dim": 256, "input_dim": 128, "n_layers": 9, "num_heads": 4,
+                "k_self": 10, "k_cross": 10, "filter_threshold": 0.0}
+
+
+def random_pair(num_keypoints: int, seed: int = 0) -> dict:
+    generator = torch.Generator().manual_seed(seed)
+    size = torch.tensor([1280.0, 640.0])
+    descriptors0 = torch.nn.functional.normalize(
+        torch.randn(num_keypoints, 128, generator=generator), dim=-1)
+    descriptors1 = torch.nn.functional.normalize(
+        descriptors0 + 0.3 * torch.randn(num_keypoints, 128, generator=generator)
+        / 128 ** 0.5, dim=-1)
+    return {f"image{side}": {"keypoints": torch.rand(num_keypoints, 2, generator=generator) * size,
+                             "descriptors": descriptors, "image_size": (1280.0, 640.0),
+                             "timestamp": 0.1 * int(side)}
+            for side, descriptors in (("0", descriptors0), ("1", descriptors1))}
+
+
+def timed(function: Callable[[], object], repeats: int) -> list[float]:
+    function()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--keypoints", type=int, nargs="+", default=[1024, 2048])
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    matcher = dg_plugin.load_matcher("dynamicglue", **DEFAULT_CONF)
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        dg_plugin.export_matcher(matcher, folder, onnx=True)
+        onnx_matcher = OnnxMatcher(Path(folder) / "dynamicglue.onnx", threads=args.threads)
+        for num_keypoints in args.keypoints:
+            pair = random_pair(num_keypoints)
+            torch_out, onnx_out = matcher(pair), onnx_matcher(pair)
+            torch_times = timed(lambda: matcher(pair), args.repeats)
+            onnx_times = timed(lambda: onnx_matcher(pair), args.repeats)
+            row = {
+                "keypoints": num_keypoints,
+                "torch_median_ms": 1e3 * statistics.median(torch_times),
+                "torch_min_ms": 1e3 * min(torch_times),
+                "onnx_median_ms": 1e3 * statistics.median(onnx_times),
+                "onnx_min_ms": 1e3 * min(onnx_times),
+                "same_matches": bool(torch.equal(torch_out["matches0"], onnx_out["matches0"])),
+                "max_score_difference": float((torch_out["matching_scores0"]
+                                               - onnx_out["matching_scores0"]).abs().max()),
+                "num_matches": int(len(torch_out["matches"])),
+            }
+            row["onnx_over_torch"] = row["onnx_median_ms"] / row["torch_median_ms"]
+            rows.append(row)
+    print(f"{'keypoints':>9} {'torch ms':>10} {'onnxrt ms':>10} {'ratio':>6} "
+          f"{'same matches':>12} {'max |dscore|':>12}")
+    for row in rows:
+        print(f"{row['keypoints']:>9} {row['torch_median_ms']:>10.1f} "
+              f"{row['onnx_median_ms']:>10.1f} {row['onnx_over_torch']:>6.2f} "
+              f"{str(row['same_matches']):>12} {row['max_score_difference']:>12.2e}")
+    print(json.dumps(rows))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
