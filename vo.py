@@ -99,12 +99,9 @@ class _Features:
         from datamodules.street import CachedFeatures
 
         self.cached = CachedFeatures(features, cache_dir)
-        self.dim: int | None = None
 
     def __call__(self, image: np.ndarray) -> dict[str, np.ndarray]:
-        out = self.cached(image)
-        self.dim = int(out["descriptors"].shape[1]) if out["descriptors"].ndim == 2 else None
-        return out
+        return self.cached(image)
 
 
 def sequence_ground_truth(seq: Any) -> tuple[np.ndarray, float | None]:
@@ -205,6 +202,11 @@ def vo(cfg: DictConfig) -> dict[str, Any]:
                               "split": cfg.split, "depth": depth_options,
                               "features": OmegaConf.to_container(cfg.features, resolve=True),
                               "sequences": {}}
+    probe = features(sequences[0][1].frame(0).image_left)["descriptors"]
+    expected = getattr(matcher, "descriptor_dim", None)
+    if expected is not None and probe.ndim == 2 and probe.shape[1] != expected:
+        raise ValueError(f"model={name} expects {expected}-d descriptors but "
+                         f"features={cfg.features.name} gives {probe.shape[1]}-d")
     pictures: dict[str, Any] = {}
     curves: dict[str, Any] = {}
     for seq_name, seq in sequences:
@@ -213,10 +215,6 @@ def vo(cfg: DictConfig) -> dict[str, Any]:
         start = time.perf_counter()
         result = odometry.run(seq, initial_pose=first)
         seconds = time.perf_counter() - start
-        if features.dim is not None and getattr(matcher, "descriptor_dim", None) not in (
-                None, features.dim):
-            raise ValueError(f"model={name} expects {matcher.descriptor_dim}-d descriptors but "
-                             f"features={cfg.features.name} gives {features.dim}-d")
         metrics = evaluate_sequence(result, ground_truth, share, cfg)
         metrics["seconds"] = seconds
         report["sequences"][seq_name] = metrics

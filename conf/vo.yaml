@@ -12,12 +12,12 @@ task_name: vo             # names the run folder under logs/
 split: test               # raw_sequences(split): for data=street, test = the graded VO sequences
 sequence_options: null    # keyword arguments of raw_sequences, e.g. {num_frames: 40} (street)
 ckpt_path: null           # checkpoint of the matcher of this run (wins over ckpts)
-ckpts:                    # model choice -> checkpoint, for multiruns (other choices: +ckpts.<name>=...)
+ckpts:                    # model choice -> checkpoint for multiruns (others: +ckpts.<name>=...)
   lightglue: null
   superglue: null
   dynamicglue: null
   dynamicglue_cpu: null
-ckpt_sweep: null          # a train.py multirun folder: model X uses its job *_X/checkpoints/last.ckpt
+ckpt_sweep: null          # a train.py multirun folder: model X uses *_X/checkpoints/last.ckpt
 allow_untrained: false    # run a learned matcher with random weights (smoke tests only)
 device: cpu               # where the matcher runs: cpu | cuda
 model_name: null          # name in the outputs; null = the model= choice

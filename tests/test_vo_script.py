@@ -133,3 +133,15 @@ def test_checkpoints_resolve_from_ckpts_or_a_training_sweep(tmp_path):
     assert checkpoint_for(cfg, "dynamicglue") == str(sweep / "1_dynamicglue/checkpoints/last.ckpt")
     assert checkpoint_for(cfg, "superglue") == str(sweep / "0_lightglue/checkpoints/last.ckpt")
     assert checkpoint_for(cfg, "mnn") is None
+
+
+def test_descriptor_size_mismatch_is_named_before_running(mnn_run, tmp_path):
+    from vo import vo
+
+    cfg = compose_vo(["model=lightglue", "allow_untrained=true", "model.matcher_conf.input_dim=64",
+                      "model.matcher_conf.descriptor_dim=32", "model.matcher_conf.n_layers=1",
+                      "model.matcher_conf.num_heads=2"] + SMALL, tmp_path)
+    with open_dict(cfg):
+        cfg.paths.cache_dir = mnn_run[2].paths.cache_dir  # the sequences rendered for mnn_run
+    with pytest.raises(ValueError, match="expects 64-d descriptors but features=sift gives 128"):
+        vo(cfg)
