@@ -2,7 +2,8 @@
 
 The public API is imported lazily (no torch / OpenCV import until first use):
 :func:`load_matcher` and :class:`PairMatcher` (:mod:`dg_plugin.api`), :func:`extract`
-(:mod:`dg_plugin.features`) and :func:`export_matcher` (:mod:`dg_plugin.export`).
+(:mod:`dg_plugin.features`), :func:`export_matcher` (:mod:`dg_plugin.export`) and
+:class:`OnnxMatcher` (:mod:`dg_plugin.onnx`, onnxruntime on an exported graph).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ _LAZY = {
     "ArchitectureMismatchError": "dg_plugin.api",
     "extract": "dg_plugin.features",
     "export_matcher": "dg_plugin.export",
+    "OnnxMatcher": "dg_plugin.onnx",
 }
 
 __all__ = ["__version__", *_LAZY]
