@@ -19,7 +19,6 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from dg_plugin.io import write_atomic
 from dg_plugin.vo.align import align_position_yaw, apply_to_poses, umeyama
 
 ALIGNMENTS = ("4dof", "se3", "sim3")
@@ -145,57 +144,19 @@ def dynamic_label(share: float | None, thresholds: Sequence[float] = (0.01, 0.05
 
 # TUM files ----------------------------------------------------------------------------------
 
-def rotation_to_quaternion(rotation: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation -> unit quaternion (qx, qy, qz, qw) with qw >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    quat = Rotation.from_matrix(rotation).as_quat()
-    return -quat if quat[3] < 0 else quat
-
-
-def write_tum(path: str | Path, timestamps: Sequence[float], poses: np.ndarray) -> None:
-    """``timestamp tx ty tz qx qy qz qw`` per frame (TUM RGB-D format), written atomically.
+def write_trajectory(path: str | Path, timestamps: Sequence[float], poses: np.ndarray) -> None:
+    """A VO trajectory as a TUM file (:func:`dg_plugin.io.poses.write_tum`, atomic).
 
     Frames whose pose is not finite are left out (TUM files have no missing-value marker).
     """
+    from dg_plugin.io.poses import write_tum
+
     poses = np.asarray(poses, dtype=np.float64)
     if len(timestamps) != len(poses):
         raise ValueError(f"{len(timestamps)} timestamps for {len(poses)} poses")
-    lines = ["# timestamp tx ty tz qx qy qz qw"]
-    for t, pose in zip(timestamps, poses):
-        if not np.isfinite(pose).all():
-            continue
-        quat = rotation_to_quaternion(pose[:3, :3])
-        lines.append(" ".join(f"{v:.17g}" for v in (t, *pose[:3, 3], *quat)))
-    write_atomic(path, "\n".join(lines) + "\n")
-
-
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """``(timestamps (N,), poses (N, 4, 4))`` from a TUM file; a bad line names file and line."""
-    from scipy.spatial.transform import Rotation
-
-    path = Path(path)
-    times, poses = [], []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        try:
-            values = [float(v) for v in line.split()]
-        except ValueError:
-            raise ValueError(f"{path} line {number}: expected numbers, got {line!r}") from None
-        if len(values) != 8 or not np.isfinite(values).all():
-            raise ValueError(f"{path} line {number}: expected 8 finite numbers "
-                             f"(timestamp tx ty tz qx qy qz qw), got {line!r}")
-        quat = np.asarray(values[4:])
-        if not np.linalg.norm(quat) > 0:
-            raise ValueError(f"{path} line {number}: the quaternion is zero")
-        pose = np.eye(4)
-        pose[:3, :3] = Rotation.from_quat(quat / np.linalg.norm(quat)).as_matrix()
-        pose[:3, 3] = values[1:4]
-        times.append(values[0])
-        poses.append(pose)
-    return np.asarray(times), np.asarray(poses).reshape(-1, 4, 4)
+    keep = valid_pose_mask(poses)
+    write_tum(path, np.asarray(timestamps, dtype=np.float64)[keep], poses[keep])
 
 
 __all__ = ["ALIGNMENTS", "align_trajectory", "ate", "rpe", "mean_rpe", "moving_pixel_share",
-           "dynamic_label", "write_tum", "read_tum", "valid_pose_mask"]
+           "dynamic_label", "write_trajectory", "valid_pose_mask"]
