@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from pathlib import Path
 from typing import Any, Mapping
@@ -218,7 +219,8 @@ def vo(cfg: DictConfig) -> dict[str, Any]:
         metrics = evaluate_sequence(result, ground_truth, share, cfg)
         metrics["seconds"] = seconds
         report["sequences"][seq_name] = metrics
-        write_trajectory(output_dir / f"trajectory_{seq_name}.txt", result.timestamps,
+        safe_name = re.sub(r"[^A-Za-z0-9._-]+", "_", str(seq_name))  # a file name, not a path
+        write_trajectory(output_dir / f"trajectory_{safe_name}.txt", result.timestamps,
                          result.poses)
         aligned = align_trajectory(result.poses, ground_truth, "4dof", list(cfg.metrics.up_axis))
         pictures[seq_name] = (ground_truth[:, :3, 3], aligned[:, :3, 3], result.lost_frames)
