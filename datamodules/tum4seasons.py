@@ -7,8 +7,10 @@
 - ``undistorted_images/cam0|cam1/<frame_id>.png``: the rectified stereo pair;
 - ``times.txt``: ``frame_id t_sec exposure_ms``;
 - poses: ``result.txt`` (cam0-to-world VIO, matched to ``times.txt`` by nearest timestamp within
-  ``pose_tolerance``) or, with ``poses=okvis2``, ``okvis2/trajectory.csv`` (``T_WS``, moved to
-  the rectified cam0 with the camchain's ``T_cam_imu`` and the rectifying rotation);
+  ``pose_tolerance``); with ``poses=gnss`` ``GNSSPoses.txt`` (the GNSS-fused reference poses,
+  keyframes only, matched by frame id, used as published); with ``poses=okvis2``
+  ``okvis2/trajectory.csv`` (``T_WS``, moved to the rectified cam0 with the camchain's
+  ``T_cam_imu`` and the rectifying rotation);
 - ``calibration/undistorted_calib_0.txt`` (``Pinhole`` K) and ``undistorted_calib_stereo.txt``
   (``T_cam1_cam0``, the baseline);
 - optional: ``KeyFrameData/`` sparse depth (``depth=keyframes``), ``depth/<frame_id>.png|.npy``
@@ -30,12 +32,12 @@ from datamodules.sequences import ImageSequence, SequenceDataModule
 from dg_plugin.io.calib import read_4seasons_camera, read_4seasons_stereo, \
     read_kalibr_camchain, rectified_baseline, rectify_fisheye_stereo
 from dg_plugin.io.poses import match_timestamps, read_4seasons_keyframe, read_4seasons_result, \
-    read_4seasons_times, read_okvis_csv, read_okvis_g2o_observations
+    read_4seasons_times, read_gnss_poses, read_okvis_csv, read_okvis_g2o_observations
 
 # The paper's validation / test recordings; the first three validate, the last three test.
 PAPER_VAL = ("2021-05-10_19-15-19", "2021-01-07_13-12-23", "2020-04-07_11-33-45")
 PAPER_TEST = ("2020-06-12_10-10-57", "2021-05-10_18-32-32", "2021-01-07_10-49-45")
-POSES = ("vio", "okvis2")
+POSES = ("vio", "gnss", "okvis2")
 PAIR_SELECTION = ("depth", "landmarks")
 
 
@@ -43,7 +45,8 @@ class TUM4SeasonsDataModule(SequenceDataModule):
     """4Seasons recordings labelled with the paper's pipeline (c = 10, s = 37 by default).
 
     Args (beyond :class:`~datamodules.sequences.SequenceDataModule`):
-        poses: ``vio`` (``result.txt``) or ``okvis2`` (``okvis2/trajectory.csv``).
+        poses: ``vio`` (``result.txt``), ``gnss`` (``GNSSPoses.txt``) or ``okvis2``
+            (``okvis2/trajectory.csv``).
         pose_tolerance: largest ``|t_image - t_pose|`` of a matched pose, seconds.
         pair_selection: ``depth`` (co-visible keypoints) or ``landmarks`` (OKVIS2 map).
         depth: ``sgbm``, ``file`` (``depth/``) or ``keyframes`` (``KeyFrameData`` sparse depth).
@@ -89,8 +92,18 @@ class TUM4SeasonsDataModule(SequenceDataModule):
     def masks_location(self, name: str) -> str:
         return f"{self.root / f'recording_{name}' / 'masks'} does not exist"
 
-    def _camera_poses(self, folder: Path, timestamps: np.ndarray) -> np.ndarray:
+    def _camera_poses(self, folder: Path, timestamps: np.ndarray,
+                      frame_ids: np.ndarray) -> np.ndarray:
         h = self.hparams
+        if h.poses == "gnss":
+            # GNSSPoses.txt rows are keyed by frame id (keyframes only): exact matches.
+            gnss = read_gnss_poses(folder / "GNSSPoses.txt")
+            position = {int(i): k for k, i in enumerate(gnss["frame_ids"])}
+            poses = np.full((len(frame_ids), 4, 4), np.nan)
+            for k, frame_id in enumerate(frame_ids):
+                if int(frame_id) in position:
+                    poses[k] = gnss["poses"][position[int(frame_id)]]
+            return poses
         if h.poses == "vio":
             trajectory = read_4seasons_result(folder / "result.txt")
             T_body_cam = np.eye(4)
@@ -124,7 +137,7 @@ class TUM4SeasonsDataModule(SequenceDataModule):
         images = folder / "undistorted_images"
         left = [str(images / "cam0" / f"{s}.png") for s in stems]
         right = [str(images / "cam1" / f"{s}.png") for s in stems]
-        poses = self._camera_poses(folder, times.timestamps)
+        poses = self._camera_poses(folder, times.timestamps, times.frame_ids)
 
         depth_paths, sparse = None, None
         if h.depth == "file":

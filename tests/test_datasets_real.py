@@ -498,6 +498,22 @@ def test_waymo_converted_layout_labels_with_box_truth_and_trains(tmp_path):
         assert (pair["gt_matches0"][~on_board] >= 0).sum() > 10
 
 
+def test_waymo_malformed_calib_and_instances_name_the_file(tmp_path):
+    from datamodules.waymo import WaymoDataModule
+
+    folder = tmp_path / "waymo" / "validation" / "seg"
+    folder.mkdir(parents=True)
+    (folder / "calib.json").write_text(json.dumps({"K": [[1, 0, 0], [0, 1, 0]],
+                                                   "image_size": [4, 4],
+                                                   "T_vehicle_cam": np.eye(4).tolist()}))
+    module = WaymoDataModule(str(tmp_path / "waymo"), str(tmp_path / "cache"))
+    with pytest.raises(ValueError, match=r"seg/calib.json: K must have shape \(3, 3\)"):
+        module.load_sequence("validation/seg")
+    (folder / "calib.json").write_text("{")
+    with pytest.raises(ValueError, match=r"seg/calib.json is not valid JSON"):
+        module.load_sequence("validation/seg")
+
+
 def test_waymo_axes_conversion_projects_forward_points_to_the_principal_point():
     from tools.waymo_convert import project_points, waymo_camera_to_opencv
 
@@ -622,6 +638,13 @@ def test_tum4seasons_okvis2_poses_landmark_pairs_and_keyframe_depth(four_seasons
     assert [(p.index0, p.index1) for p in pairs] == expected and expected
     okvis.hparams.min_covisible = 4
     assert okvis.select_pairs(seq) == []
+
+    gnss = TUM4SeasonsDataModule(str(root), str(tmp_path / "cache"), max_frames=46,
+                                 poses="gnss")
+    [(_, seq)] = gnss.raw_sequences("train")
+    # GNSSPoses.txt row 1 is frame 1; frame 0 and the non-keyframes 3, 4 have no GNSS pose.
+    np.testing.assert_allclose(seq.poses[1][:3, 3], [-0.060722, 0.057625, -0.150040])
+    assert np.isnan(seq.poses[[0, 3, 4]]).all() and np.isfinite(seq.poses[2]).all()
 
     sparse = TUM4SeasonsDataModule(str(root), str(tmp_path / "cache"), max_frames=46,
                                    depth="keyframes")

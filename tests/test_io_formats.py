@@ -296,3 +296,23 @@ def test_folder_calib_round_trip_and_errors(tmp_path):
     with pytest.raises(ValueError, match=r"bad.yaml: missing key 'baseline'"):
         read_folder_calib(tmp_path / "bad.yaml")
     shutil.rmtree(tmp_path)
+
+
+def test_folder_times_both_forms_and_errors(tmp_path):
+    from dg_plugin.io.poses import read_folder_times
+
+    times = tmp_path / "times.txt"
+    times.write_text("# stem t\n0000 1.5\n0001 1.6\n")
+    stems, values = read_folder_times(times)
+    assert stems == ["0000", "0001"] and values.tolist() == [1.5, 1.6]
+    times.write_text("1.5\n1.6\n")
+    assert read_folder_times(times)[0] is None
+    times.write_text("0000 1.5\n0001\n")
+    with pytest.raises(ValueError, match=r"times.txt, line 2: expected '<image stem> <t_sec>'"):
+        read_folder_times(times)
+    times.write_text("0000 1.5\n0001 x\n")
+    with pytest.raises(ValueError, match=r"times.txt, line 2: expected a timestamp"):
+        read_folder_times(times)
+    times.write_text("0000 1.5\n0001 1.4\n")
+    with pytest.raises(ValueError, match=r"times.txt, line 2: timestamps must not decrease"):
+        read_folder_times(times)
