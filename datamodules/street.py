@@ -301,7 +301,11 @@ class StreetDataModule(PairDataModule):
 
     def _labels_config(self) -> dict[str, Any]:
         h = self.hparams
-        return {"features": self.features_fn.features, "depth": h.depth,
+        # The depth source's parameters (e.g. SGBMParams) are part of the key: new defaults
+        # must not reuse labels made with the old ones.
+        depth = (dataclasses.asdict(self.depth_source)
+                 if dataclasses.is_dataclass(self.depth_source) else h.depth)
+        return {"features": self.features_fn.features, "depth": depth,
                 "label_config": dataclasses.asdict(self.label_config), "stride": h.stride,
                 "min_covisible": h.min_covisible, "max_dt": h.max_dt,
                 "max_temporal_pairs": h.max_temporal_pairs,

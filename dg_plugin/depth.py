@@ -53,6 +53,10 @@ class SGBMParams:
         speckle_range: disparity spread allowed inside a component (OpenCV multiplies by 16).
         pre_filter_cap: clip of the x-derivative pre-filter.
         mode: ``"sgbm_3way"`` (fast, 5 directions), ``"sgbm"`` or ``"hh"`` (full 8 directions).
+        max_disparity_step: pixels whose ``(2 edge_radius + 1)^2`` neighbourhood spans more than
+            this many pixels of disparity (a depth discontinuity, where SGBM fattens the nearer
+            surface) or touches an invalid pixel become NaN; None keeps them.
+        edge_radius: neighbourhood radius of that test, pixels.
     """
 
     min_disparity: int = 0
@@ -66,6 +70,8 @@ class SGBMParams:
     speckle_range: int = 2
     pre_filter_cap: int = 63
     mode: str = "sgbm_3way"
+    max_disparity_step: float | None = 1.0
+    edge_radius: int = 1
 
 
 _SGBM_MODES = {"sgbm": 0, "hh": 1, "sgbm_3way": 2, "hh4": 3}
@@ -105,7 +111,24 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray,
     # SGBM returns fixed-point disparity * 16; invalid pixels are (min_disparity - 1) * 16.
     disparity = raw.astype(np.float32) / 16.0
     disparity[(raw < params.min_disparity * 16) | (disparity <= 0)] = np.nan
+    if params.max_disparity_step is not None:
+        disparity[disparity_edges(disparity, params.max_disparity_step, params.edge_radius)] = \
+            np.nan
     return disparity
+
+
+def disparity_edges(disparity: np.ndarray, max_step: float, radius: int = 1) -> np.ndarray:
+    """``(H, W)`` bool: the neighbourhood (radius ``radius``) spans more than ``max_step`` pixels
+    of disparity or holds a NaN. OpenCV's edge-aware WLS filter lives in opencv-contrib, which
+    this project does not depend on, so discontinuities are rejected with a min/max filter."""
+    import cv2
+
+    kernel = np.ones((2 * radius + 1,) * 2, np.uint8)
+    finite = np.isfinite(disparity)
+    high = cv2.dilate(np.where(finite, disparity, np.inf).astype(np.float32), kernel)
+    low = cv2.erode(np.where(finite, disparity, -np.inf).astype(np.float32), kernel)
+    with np.errstate(invalid="ignore"):
+        return ~((high - low) <= max_step)
 
 
 def disparity_to_depth(disparity: np.ndarray, focal: float, baseline: float) -> np.ndarray:

@@ -13,21 +13,31 @@ from tests.test_labels import BASELINE, FOCAL, street_scene
 
 def test_sgbm_depth_stays_in_the_measured_error_band():
     """Measured on the test street (320x240, f = 300 px, b = 0.6 m, depth 4-45 m, 64
-    disparities): valid share 0.80 (the left 64 columns cannot be matched; 0.998 right of
-    them), median relative error 0.6 %, 90th percentile 2.8 %, 97 % of valid pixels within 5 %.
+    disparities), frames 0 / 4. Raw SGBM (no discontinuity test): valid share 0.80 / 0.79 (the
+    left 64 columns cannot be matched; 0.998 / 0.986 right of them), median relative error
+    0.6 / 1.2 %, 90th percentile 2.8 / 4.8 %, 97 / 95 % of valid pixels within 5 %, 99th
+    percentile 7.0 / 8.1 %. The default discontinuity test (1 px) keeps 0.94 / 0.92 right of
+    the band and cuts the 99th percentile to 6.6 / 7.0 %.
     """
     scene = street_scene()
     for index in (0, 4):
         frame = scene.frame(index)
-        depth = stereo_depth(frame.image_left, frame.image_right, scene.K, scene.baseline,
+        raw = stereo_depth(frame.image_left, frame.image_right, scene.K, scene.baseline,
+                           SGBMParams(num_disparities=64, max_disparity_step=None))
+        edged = stereo_depth(frame.image_left, frame.image_right, scene.K, scene.baseline,
                              SGBMParams(num_disparities=64))
-        valid = np.isfinite(depth)
-        assert valid.mean() > 0.75 and valid[:, 64:].mean() > 0.97
-        assert not valid[:, :60].any()  # SGBM's dead band is NaN, never 0 or inf
-        relative = np.abs(depth[valid] - frame.depth[valid]) / frame.depth[valid]
-        assert np.median(relative) < 0.02
-        assert np.percentile(relative, 90) < 0.06
-        assert (relative < 0.05).mean() > 0.93
+        tails = []
+        for depth, right_share in ((raw, 0.97), (edged, 0.9)):
+            valid = np.isfinite(depth)
+            assert valid.mean() > 0.7 and valid[:, 64:].mean() > right_share
+            assert not valid[:, :60].any()  # SGBM's dead band is NaN, never 0 or inf
+            relative = np.abs(depth[valid] - frame.depth[valid]) / frame.depth[valid]
+            assert np.median(relative) < 0.02
+            assert np.percentile(relative, 90) < 0.06
+            assert (relative < 0.05).mean() > 0.93
+            tails.append(np.percentile(relative, 99))
+        assert np.isfinite(edged).sum() < np.isfinite(raw).sum()
+        assert tails[1] < tails[0]  # dropping discontinuities removes the worst errors
 
 
 def test_disparity_to_depth_is_focal_times_baseline_over_disparity():
@@ -84,3 +94,17 @@ def test_ground_truth_source_turns_inf_and_zero_into_nan():
 
     depth = GroundTruthDepth()(FrameStub(), np.eye(3), 0.5)
     assert np.isnan(depth[0, :2]).all() and depth[0, 2] == 3.0
+
+
+def test_disparity_edges_flag_a_step_and_the_neighbours_of_holes():
+    from dg_plugin.depth import disparity_edges
+
+    disparity = np.full((5, 20), 20.0, np.float32)
+    disparity[:, 10:] = 5.0  # a 15 px disparity step between columns 9 and 10
+    disparity[2, 3] = np.nan
+    edges = disparity_edges(disparity, max_step=1.0, radius=1)
+    expected = np.zeros((5, 20), bool)
+    expected[:, 9:11] = True  # both sides of the step, radius 1
+    expected[1:4, 2:5] = True  # the hole and its 8 neighbours
+    np.testing.assert_array_equal(edges, expected)
+    assert not disparity_edges(disparity[:, 12:], max_step=1.0).any()  # flat: nothing

@@ -592,3 +592,28 @@ def test_labels_on_the_street_renderer(sift_1024):
     assert report["gt"]["match_precision"] >= 0.95
     # Measured: 0.99 with exact depth, 0.89 with SGBM (0.3 m baseline, 300 px focal length).
     assert report["sgbm"]["match_precision"] >= 0.85
+
+
+# Per-pair motion truth -------------------------------------------------------------------------
+
+def test_instance_moved_uses_box_corners_and_treats_a_stopped_car_as_static():
+    from types import SimpleNamespace
+
+    from dg_plugin.labels.protocol import instance_displacement, instance_moved
+
+    box = (((0.0, 0.0, 0.75), (2.0, 1.0, 0.75), 0.0),)  # 4 x 2 x 1.5 m, origin on the ground
+    seq = SimpleNamespace(instances={k: SimpleNamespace(boxes=box) for k in (1, 2, 3, 4)})
+    turn = np.eye(4)
+    turn[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]  # 90 degrees about z, in place
+    pose0 = {k: np.eye(4) for k in (1, 2, 3, 4)}
+    pose1 = {1: np.eye(4), 2: translation(0.1, 0, 0), 3: translation(0.5, 0, 0), 4: turn}
+    frame0 = SimpleNamespace(timestamp=0.0, instance_poses=pose0)
+    frame1 = SimpleNamespace(timestamp=0.4, instance_poses=pose1)
+    displacement = instance_displacement(seq, frame0, frame1)
+    # Corner (2, 1) turns to (-1, 2): sqrt(3^2 + 1^2).
+    np.testing.assert_allclose([displacement[k] for k in (1, 2, 3, 4)],
+                               [0.0, 0.1, 0.5, np.sqrt(10.0)])
+    assert instance_moved(seq, frame0, frame1) == {1: False, 2: False, 3: True, 4: True}
+    same_time = SimpleNamespace(timestamp=0.0, instance_poses=pose1)
+    assert not any(instance_moved(seq, frame0, same_time).values())
+    assert instance_moved(SimpleNamespace(), frame0, frame1) is None

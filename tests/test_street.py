@@ -159,3 +159,37 @@ def test_make_labels_writes_the_quality_report(prepared, cache_dir, compose_cfg)
         assert {"temporal", "stereo"} == set(quality["by_kind"])
     # With exact depth the labels only differ from the reference by its stricter occlusion test.
     assert written["quality"]["gt"]["match_precision"] > 0.95
+
+
+def test_train_config_defaults_to_street_and_input_dim_follows_the_features(tmp_path):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from tests.conftest import CONF_DIR
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        default = compose(config_name="train")
+        points = compose(config_name="train", overrides=["data=points"])
+        superpoint = compose(config_name="train", overrides=["features=superpoint",
+                                                             "model=lightglue"])
+        mnn = compose(config_name="train", overrides=["model=mnn"])
+    GlobalHydra.instance().clear()
+    assert default.data._target_ == "datamodules.street.StreetDataModule"
+    assert default.model.matcher == "dynamicglue"
+    assert default.data.descriptor_dim == 128 == default.model.matcher_conf.input_dim
+    assert points.model.matcher_conf.input_dim == 256 == points.data.descriptor_dim
+    assert superpoint.model.matcher_conf.input_dim == 256
+    assert "input_dim" not in mnn.model.get("matcher_conf", {})
+
+
+def test_descriptor_dim_that_the_extractor_does_not_give_is_refused(tmp_path):
+    image = np.random.default_rng(0).integers(0, 255, (120, 160), dtype=np.uint8)
+    features = CachedFeatures({**TINY["features"], "descriptor_dim": 256}, tmp_path)
+    assert features.key == CachedFeatures(TINY["features"], tmp_path).key  # not in the key
+    with pytest.raises(ValueError, match="128-d descriptors but the features config says "
+                                         "descriptor_dim: 256"):
+        features(image)
+    with pytest.raises(ValueError, match="descriptor_dim 128 differs"):
+        StreetDataModule(cache_dir=str(tmp_path), **{**TINY, "features": {
+            **TINY["features"], "descriptor_dim": 256}}, descriptor_dim=128)
