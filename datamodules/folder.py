@@ -6,8 +6,8 @@
       images/left/<stem>.png|jpg     rectified left images, sorted by name
       images/right/<stem>.png|jpg    rectified right images, same stems (optional with depth/)
       times.txt                      '<stem> <t_sec>' per line, or one '<t_sec>' per sorted image
-      trajectory.txt                 TUM: t tx ty tz qx qy qz qw, left camera to world (OpenCV axes)
-      calib.yaml                     K: [fx, fy, cx, cy], baseline: metres (+ image_size, depth_scale)
+      trajectory.txt                 TUM 't tx ty tz qx qy qz qw': left camera to world, OpenCV
+      calib.yaml                     K: [fx, fy, cx, cy], baseline (m); image_size, depth_scale
       depth/<stem>.npy|png           optional metric depth of the left image
       masks/<stem>.png               optional instance ids (0 static, ids stable over time)
 

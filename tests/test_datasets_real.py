@@ -12,7 +12,6 @@ import json
 import logging
 import shutil
 from pathlib import Path
-from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -144,9 +143,10 @@ def test_tum4seasons_labels_and_trains_fast_dev_run(four_seasons, tmp_path, capl
         # One recording in every split: labelled once (the default split rule is tested on
         # the same tree without labelling in test_tum4seasons_default_splits...).
         metrics = _train(["data=tum4seasons", f"data.root={four_seasons}", "data.max_frames=16",
-                          "data.frame_step=3", "data.stride=12", f"data.train_sequences=[{RECORDING}]",
-                          f"data.val_sequences=[{RECORDING}]", f"data.test_sequences=[{RECORDING}]"],
-                         tmp_path)
+                          "data.frame_step=3", "data.stride=12",
+                          f"data.train_sequences=[{RECORDING}]",
+                          f"data.val_sequences=[{RECORDING}]",
+                          f"data.test_sequences=[{RECORDING}]"], tmp_path)
     assert np.isfinite(metrics["train/loss"])
     assert "NO moving-object masks" in caplog.text
     labels = sorted((tmp_path / "cache" / "tum4seasons" / "labels").rglob("pairs.json"))

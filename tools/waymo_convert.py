@@ -231,8 +231,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     try:
         import waymo_open_dataset  # noqa: F401
     except ImportError:
-        parser.error("needs the waymo-open-dataset package (pip install waymo-open-dataset-tf-2-12-0 "
-                     "or the build matching your TensorFlow); it is not a dg_plugin dependency")
+        parser.error("needs the waymo-open-dataset package (the build matching your "
+                     "TensorFlow, e.g. waymo-open-dataset-tf-2-12-0); it is not a dg_plugin "
+                     "dependency")
     for path in args.segments:
         print(f"converting {path}")
         _convert_segment(path, args.out, args.speed_threshold, args.camera)

@@ -7,7 +7,7 @@ root: null                      # a sequence folder, or a folder of sequence fol
 cache_dir: ${paths.cache_dir}   # labels land in <cache_dir>/folder/
 features: ${features}           # the extractor config (conf/features/<name>.yaml)
 descriptor_dim: ${features.descriptor_dim}  # descriptor size; the models' input_dim follows it
-train_sequences: null           # sequence folder names (or fnmatch patterns); null = all not val/test
+train_sequences: null           # sequence folder names or patterns; null = all not val/test
 val_sequences: []               # validation sequences
 test_sequences: []              # test sequences (the in-the-wild evaluation)
 pose_tolerance: 0.005           # largest |t_image - t_pose| of a matched pose, seconds

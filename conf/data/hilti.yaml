@@ -1,6 +1,6 @@
 # Hilti-Oxford 2022 ROS1 bags (Alphasense front stereo pair, mono8 720x540), rectified with
 # OpenCV's fisheye model from a Kalibr camchain, poses from a TUM file; paper stride s = 13.
-#   python train.py data=hilti data.root=/data/hilti2022 data.test_sequences=[exp21_outside_building]
+#   python train.py data=hilti data.root=/data/hilti2022 data.test_sequences=[exp21_*]
 _target_: datamodules.hilti.HiltiDataModule
 root: null                      # folder with <name>.bag, <name>_imu.txt and camchain.yaml
 cache_dir: ${paths.cache_dir}   # rectified frames and labels land in <cache_dir>/hilti/
@@ -9,7 +9,7 @@ descriptor_dim: ${features.descriptor_dim}  # descriptor size; the models' input
 topics: [/alphasense/cam0/image_raw, /alphasense/cam1/image_raw]  # left, right image topics
 camchain: camchain.yaml         # Kalibr camchain, relative to root (or absolute)
 trajectory: "{name}_imu.txt"    # TUM trajectory file per bag, relative to root
-poses_frame: imu                # the trajectory's frame: imu (Hilti ground truth) | cam0 (raw left camera)
+poses_frame: imu                # trajectory frame: imu (Hilti ground truth) | cam0 (raw left)
 pose_tolerance: 0.005           # largest |t_image - t_pose| of a matched pose, seconds
 sync_tolerance: 0.001           # largest |t_cam0 - t_cam1| of a stereo pair, seconds
 balance: 0.0                    # fisheye rectification: 0 crops to valid pixels, 1 keeps all

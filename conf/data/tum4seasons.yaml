@@ -9,12 +9,13 @@ cache_dir: ${paths.cache_dir}   # labels land in <cache_dir>/tum4seasons/
 features: ${features}           # the extractor config (conf/features/<name>.yaml)
 descriptor_dim: ${features.descriptor_dim}  # descriptor size; the models' input_dim follows it
 train_sequences: null           # recording dates (or fnmatch patterns); null = all not val/test
-val_sequences: [2021-05-10_19-15-19, 2021-01-07_13-12-23, 2020-04-07_11-33-45]  # paper val/test list, first half
-test_sequences: [2020-06-12_10-10-57, 2021-05-10_18-32-32, 2021-01-07_10-49-45]  # paper val/test list, second half
-poses: vio                      # vio (result.txt) | gnss (GNSSPoses.txt, keyframes) | okvis2 (okvis2/trajectory.csv + camchain)
+# The paper's six val/test recordings: the first three validate, the last three test.
+val_sequences: [2021-05-10_19-15-19, 2021-01-07_13-12-23, 2020-04-07_11-33-45]
+test_sequences: [2020-06-12_10-10-57, 2021-05-10_18-32-32, 2021-01-07_10-49-45]
+poses: vio                      # vio (result.txt) | gnss (GNSSPoses.txt) | okvis2 (okvis2/)
 pose_tolerance: 0.002           # largest |t_image - t_pose| of a matched pose, seconds
 pair_selection: depth           # depth (co-visible keypoints) | landmarks (okvis2/final_map.g2o)
-depth: sgbm                     # sgbm | file (depth/<frame_id>.png|npy, e.g. IGEV) | keyframes (sparse)
+depth: sgbm                     # sgbm | file (depth/<frame_id>.png|npy) | keyframes (KeyFrameData)
 depth_scale: 1000.0             # 16-bit depth PNG units per metre
 max_frames: null                # keep the first N frames of each recording (null = all)
 frame_step: 1                   # keep every n-th frame (30 Hz recordings)
