@@ -504,6 +504,8 @@ def write_markdown(path: Path, rows: list[dict], train_rows: list[dict],
                    args: argparse.Namespace) -> None:
     lines = [f"# Matcher benchmark ({datetime.datetime.now():%Y-%m-%d %H:%M})", "",
              f"torch {torch.__version__}, {args.threads} threads, {os.cpu_count()} CPUs visible, "
+             f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
+             f"load average {' '.join(f'{v:.1f}' for v in os.getloadavg())} at the end, "
              f"median of {args.repeats} interleaved repeats after {args.warmup} warm-up(s). "
              "Random (untrained) weights at the published sizes (9 layers, d=256, 4 heads; "
              "SuperGlue 100 Sinkhorn iterations); kornia's adaptive LightGlue with random "
@@ -653,6 +655,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                              "process); both: default, then a tuned rerun of --tuned-matchers")
     parser.add_argument("--tuned-matchers", nargs="+", default=list(TUNED_MATCHERS),
                         choices=MATCHERS, help="matchers of the tuned rerun of --allocator both")
+    parser.add_argument("--omp-wait-policy", choices=("inherit", "passive", "active"),
+                        default="inherit",
+                        help="OpenMP threads between parallel regions: passive (sleep) or "
+                             "active (spin); set in a fresh process. On a machine shared with "
+                             "other jobs spinning threads made a DynamicGlue layer 10x slower "
+                             "(docs/benchmark.md)")
     parser.add_argument("--no-cuda", action="store_true", help="skip CUDA even when present")
     parser.add_argument("--out", type=Path, default=None,
                         help="run folder, default logs/bench/<timestamp>")
@@ -686,6 +694,12 @@ def main(argv: list[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     train_rows: list[dict] = []
+    policy = args.omp_wait_policy.upper()
+    if args.omp_wait_policy != "inherit" and os.environ.get("OMP_WAIT_POLICY") != policy:
+        # OpenMP reads the variable when it starts, before torch is imported: a fresh process.
+        subprocess.run([sys.executable, __file__, *argv],
+                       env={**os.environ, "OMP_WAIT_POLICY": policy}, check=True)
+        return
     if args.allocator == "tuned" and not _tuned_env_active():
         # glibc reads the MALLOC_* variables at start-up only: re-run in a fresh process.
         env = {**os.environ, **TUNED_ALLOCATOR_ENV}

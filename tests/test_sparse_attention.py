@@ -162,3 +162,15 @@ def test_tiny_pair_falls_back_to_pyg_or_fails_when_forced():
 def test_unknown_fast_path_is_rejected():
     with pytest.raises(ValueError, match="fast_path"):
         DynamicGlue(fast_path="cuda", **SMALL)
+
+
+@pytest.mark.slow
+def test_dynamicglue_compiled_path_gives_pyg_log_assignment():
+    reference, _ = models()
+    compiled = DynamicGlue(fast_path="compiled", **SMALL)
+    compiled.load_state_dict(reference.state_dict())
+    data = points_pair(6)
+    with torch.no_grad():
+        expected = reference(data)["log_assignment"][0]
+        torch.testing.assert_close(compiled(data)["log_assignment"][0], expected, atol=1e-5,
+                                   rtol=0)

@@ -339,7 +339,7 @@ class DynamicGlue(Matcher):
         time_difference = ((t1 - t0) if self.use_time else torch.zeros_like(t0)).to(dtype)
 
         batch = torch.cat([data["batch0"], data["batch1"]]).to(keypoints0.device)
-        # record_function scopes name the stages in torch.profiler traces (bench/profile.py).
+        # record_function scopes name the stages in profiler traces (bench/profile_dynamicglue.py).
         with record_function("dynamicglue.self_graph"):
             self_edges = torch.cat([self_knn_edges(keypoints0, ptr0, self.k_self),
                                     self_knn_edges(keypoints1, ptr1, self.k_self) + num_nodes0],
