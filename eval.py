@@ -30,12 +30,14 @@ def _best_checkpoint(run_dir: Path) -> Path | None:
     folder = run_dir / "checkpoints"
     if not folder.is_dir():
         return None
-    best = sorted(p for p in folder.glob("*.ckpt") if p.name != "last.ckpt")
-    if len(best) == 1:
-        return best[0]
+    best = sorted((p for p in folder.glob("*.ckpt") if p.name != "last.ckpt"),
+                  key=lambda p: p.stat().st_mtime)
     if len(best) > 1:
-        raise ValueError(f"{folder} holds {len(best)} best checkpoints "
-                         f"({', '.join(p.name for p in best)}); pass ckpt_path=<one of them>")
+        # save_top_k=1 keeps one per run; more are left over from an earlier run in the folder.
+        log.warning("%s holds %d best checkpoints; using the newest, %s", folder, len(best),
+                    best[-1].name)
+    if best:
+        return best[-1]
     last = folder / "last.ckpt"
     return last if last.is_file() else None
 

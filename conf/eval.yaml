@@ -19,4 +19,14 @@ seed: 42                  # seeds python, numpy and torch; null for none
 # The weights of a learned matcher: a .ckpt file, a training run folder (its best checkpoint,
 # else last.ckpt), or a training multirun folder (the job folder `<n>_<model>` of this model).
 ckpt_path: ${oc.select:ckpts.${hydra:runtime.choices.model},null}
-ckpts: {}                 # model name -> checkpoint (or folder), used when ckpt_path is not given
+# model name -> checkpoint (or folder), used when ckpt_path is not given (`+ckpts.<name>=` for
+# a model not listed here).
+ckpts:
+  lightglue: null
+  superglue: null
+  dynamicglue: null
+  dynamicglue_cpu: null
+  dynamicglue_no_edge_features: null
+  dynamicglue_no_time: null
+  dynamicglue_no_pair_norm: null
+  dynamicglue_iterative: null

@@ -134,7 +134,8 @@ _ARROWS = {"M_mov": "M_mov ↓", "K_mov": "K_mov ↓", "ms/pair": "ms/pair ↓"}
 def format_markdown(runs: Sequence[Run], title: str | None = None) -> str:
     """The comparison table as markdown: one row per run, metrics in %, counts, ms per pair.
 
-    Higher is better except for the columns marked ↓; the best AUC, P and MS are in bold.
+    Higher is better except for the columns marked ↓; the best AUC, P and MS are in bold
+    (unless every row ties).
     """
     runs = list(runs)
     overrides = distinguishing_overrides(runs) if runs else []
@@ -149,7 +150,8 @@ def format_markdown(runs: Sequence[Run], title: str | None = None) -> str:
         cells = [run.model, extra.replace("|", "\\|")]
         for _, key, kind in TABLE_COLUMNS:
             text = format_cell(run.metrics.get(key), kind)
-            if key in best and len(runs) > 1 and run.metrics.get(key) == best[key]:
+            if key in best and len(runs) > 1 and run.metrics.get(key) == best[key] and any(
+                    other.metrics.get(key) != best[key] for other in runs):
                 text = f"**{text}**"
             cells.append(text)
         lines.append("| " + " | ".join(cells) + " |")

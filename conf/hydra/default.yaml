@@ -1,7 +1,9 @@
 run:
   dir: ${paths.log_dir}/${task_name}/runs/${now:%Y-%m-%d}_${now:%H-%M-%S}
 sweep:
-  dir: ${paths.log_dir}/${task_name}/multiruns/${now:%Y-%m-%d}_${now:%H-%M-%S}
+  # Relative to the launch folder (= paths.root_dir): the sweeper resolves this before Hydra's
+  # runtime config exists, so ${paths.log_dir} (which needs ${hydra:runtime.cwd}) cannot be used.
+  dir: logs/${task_name}/multiruns/${now:%Y-%m-%d}_${now:%H-%M-%S}
   subdir: ${hydra.job.num}_${hydra.runtime.choices.model}
 job:
   chdir: false

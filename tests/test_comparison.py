@@ -1,0 +1,133 @@
+"""dg_plugin.comparison: table rows from run folders, pose-error curves and moving bars (pixels)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dg_plugin import comparison
+from dg_plugin.comparison import PALETTE, PlotFrame
+
+
+def _run_folder(root: Path, name: str, model: str, metrics: dict[str, float],
+                pose_errors: list[float], overrides: list[str]) -> Path:
+    folder = root / name
+    (folder / ".hydra").mkdir(parents=True)
+    record = {"model": model, "data": "points", **{f"test/{k}": v for k, v in metrics.items()}}
+    (folder / "metrics.json").write_text(json.dumps(record))
+    with open(folder / "test_pairs.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["pair", "pose_error"])
+        writer.writerows([[f"p{i}", e] for i, e in enumerate(pose_errors)])
+    (folder / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+    return folder
+
+
+METRICS_DG = {"auc@5": 0.25, "auc@10": 0.5, "auc@20": 0.75, "precision": 0.9,
+              "matching_score": 0.4, "m_mov": 0.02, "k_mov": 0.1, "num_pairs": 4.0,
+              "num_matches": 120.0, "ms_per_pair": 12.345}
+METRICS_MNN = {**METRICS_DG, "auc@5": 0.5, "precision": 0.8, "m_mov": 0.2, "k_mov": 0.9,
+               "ms_per_pair": 0.5}
+
+
+@pytest.fixture
+def sweep(tmp_path: Path) -> Path:
+    # Job order puts DynamicGlue first; the table must still start with MNN (paper order).
+    _run_folder(tmp_path, "0_dynamicglue", "dynamicglue", METRICS_DG, [1.0, 3.0, math.inf, 30.0],
+                ["model=dynamicglue", "data=points", "trainer.max_epochs=2"])
+    _run_folder(tmp_path, "1_mnn", "mnn", METRICS_MNN, [0.5, 0.5, 0.5, 0.5],
+                ["model=mnn", "data=points"])
+    return tmp_path
+
+
+def _cells(markdown: str) -> list[list[str]]:
+    rows = [line for line in markdown.splitlines() if line.startswith("|")]
+    return [[c.strip() for c in row.strip("|").split("|")] for row in rows[2:]]
+
+
+def test_table_rows_follow_the_paper_order_with_percentages(sweep):
+    runs = comparison.table_order(comparison.find_runs(sweep))
+    assert [r.model for r in runs] == ["mnn", "dynamicglue"]
+    rows = _cells(comparison.format_markdown(runs))
+    header = comparison.HEADER
+    mnn, dg = (dict(zip(header, row)) for row in rows)
+    assert mnn["model"] == "mnn" and dg["model"] == "dynamicglue"
+    # Only what is not shared by all jobs: data=points is common, the epochs are not.
+    assert dg["overrides"] == "trainer.max_epochs=2" and mnn["overrides"] == "-"
+    assert dg["AUC@5"] == "25.00" and mnn["AUC@5"] == "**50.00**"  # the best in bold
+    assert dg["P"] == "**90.00**" and mnn["P"] == "80.00"
+    assert dg["AUC@20"] == mnn["AUC@20"] == "75.00"  # a tie of all rows: no bold
+    assert dg["K_mov"] == "10.00" and mnn["M_mov"] == "20.00"
+    assert dg["pairs"] == "4" and dg["matches"] == "120" and dg["ms/pair"] == "12.3"
+
+
+def test_write_comparison_writes_md_csv_and_plots(sweep):
+    outputs = comparison.write_comparison(sweep)
+    assert set(outputs) == {"md", "csv", "curves", "bars"}
+    with open(outputs["csv"]) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["model"] for r in rows] == ["mnn", "dynamicglue"]
+    assert float(rows[1]["AUC@10"]) == pytest.approx(50.0)
+    assert float(rows[1]["ms/pair"]) == pytest.approx(12.345)
+    assert rows[1]["job"] == "0" and rows[1]["run_dir"].endswith("0_dynamicglue")
+    import cv2
+
+    for key in ("curves", "bars"):
+        image = cv2.imread(str(outputs[key]))
+        assert image is not None and image.shape == (480, 720, 3)
+
+
+def test_no_finished_job_writes_nothing(tmp_path):
+    (tmp_path / "0_mnn").mkdir()
+    assert comparison.write_comparison(tmp_path) == {}
+    assert not (tmp_path / "comparison.md").exists()
+
+
+def test_corrupt_metrics_file_is_named(tmp_path):
+    folder = tmp_path / "0_mnn"
+    folder.mkdir()
+    (folder / "metrics.json").write_text("{not json")
+    with pytest.raises(ValueError, match="0_mnn/metrics.json"):
+        comparison.find_runs(tmp_path)
+
+
+def test_recall_curve_steps_at_each_error_below_the_limit():
+    xs, ys = comparison.recall_curve([3.0, 1.0, math.inf, 30.0], 20.0)
+    # 4 pairs: a quarter recalled at 1 deg, half at 3 deg; inf and 30 deg never (below 20 deg).
+    assert xs.tolist() == [0.0, 1.0, 1.0, 3.0, 3.0, 20.0]
+    assert ys.tolist() == [0.0, 0.0, 0.25, 0.25, 0.5, 0.5]
+    # Its area up to 5 deg with the steps held: (0.25 * 2 + 0.5 * 2) / 5.
+    xs5, ys5 = comparison.recall_curve([3.0, 1.0, math.inf, 30.0], 5.0)
+    assert float(np.sum(np.diff(xs5) * ys5[:-1])) / 5.0 == pytest.approx(0.3)
+
+
+def test_curve_pixels_sit_at_the_recall_of_their_model():
+    frame = PlotFrame()
+    image = comparison.draw_pose_error_curves({"a": [2.0, 6.0], "b": [0.0, 0.0, 0.0, 0.0]}, frame)
+    # Model a: half of its pairs are below 4 and 5 degrees; the rise to 1 is at 6 degrees.
+    for x, y in ((4.0, 0.5), (5.0, 0.5), (6.0, 0.8)):
+        column, row = frame.to_pixel(x, y)
+        assert tuple(int(v) for v in image[row, column]) == PALETTE[0]
+    # Model b has every pair at 0 degrees: its curve runs along recall 1 (drawn over a's).
+    column, row = frame.to_pixel(1.0, 1.0)
+    assert tuple(int(v) for v in image[row, column]) == PALETTE[1]
+    column, row = frame.to_pixel(1.0, 0.5)
+    assert tuple(int(v) for v in image[row, column]) == (255, 255, 255)
+
+
+def test_bar_heights_are_the_moving_ratios():
+    frame = PlotFrame(x_max=2, y_max=1.0)
+    image = comparison.draw_moving_bars({"mnn": (0.2, 0.9), "dg": (0.05, 0.4)}, frame)
+    mnn_colour = PALETTE[0]
+    dg_dark = tuple(int(c * 0.6) for c in PALETTE[1])
+    # Inside each bar just below its top, and white just above it.
+    for x, value, colour in ((0.27, 0.2, mnn_colour), (1.72, 0.4, dg_dark)):
+        column, row = frame.to_pixel(x, value)
+        assert tuple(int(v) for v in image[row + 2, column]) == colour
+        top = frame.to_pixel(x, value + 0.1)
+        assert tuple(int(v) for v in image[top[1], top[0]]) != colour
