@@ -3,6 +3,7 @@
 ::
 
     python tools/bench_onnx.py [--keypoints 1024 2048] [--repeats 10] [--threads 2]
+    python tools/bench_onnx.py --street     # agreement only, on rendered street pairs (SIFT)
 
 The model has the default architecture (``conf/model/dynamicglue.yaml``: width 256, 9 layers,
 4 heads, k = 10) with 128-D (SIFT-sized) input descriptors, a fixed random initialisation and
@@ -13,6 +14,10 @@ since latency does not depend on the weights. Each pair has uniformly random key
 ``torch.no_grad``; onnxruntime runs the graph of ``python -m dg_plugin.export --onnx``. Both get
 ``--threads`` threads. Prints the median and min of ``--repeats`` timed calls after one warm-up,
 the ratio, and whether the matches agree.
+
+``--street`` instead compares the two on SIFT features of rendered street frames
+(:mod:`dg_plugin.sim`, 800x400, moving cars) for pairs of different keypoint counts, with
+intrinsics and timestamps: equal matches, and the largest score and log-assignment differences.
 """
 
 from __future__ import annotations
@@ -52,6 +57,48 @@ def random_pair(num_keypoints: int, seed: int = 0) -> dict:
             for side, descriptors in (("0", descriptors0), ("1", descriptors1))}
 
 
+def street_pairs() -> list[dict]:
+    """SIFT pairs of frames (0, 2) and (1, 2) of a rendered street, of unequal sizes."""
+    from dg_plugin.sim import StreetConfig, render_sequence
+
+    sequence = render_sequence(StreetConfig(seed=0, num_frames=3))
+    frames = [sequence.frame(i) for i in range(3)]
+    K = torch.tensor(sequence.K, dtype=torch.float32)
+    pairs = []
+    for (index0, count0), (index1, count1) in (((0, 1024), (2, 700)), ((1, 512), (2, 2048))):
+        pairs.append({f"image{side}": {
+            **dg_plugin.extract(frames[index].image_left, max_keypoints=count),
+            "timestamp": frames[index].timestamp, "K": K}
+            for side, index, count in (("0", index0, count0), ("1", index1, count1))})
+    return pairs
+
+
+def street_agreement(matcher, onnx_matcher) -> list[dict]:
+    from dg_plugin.api import _side_to_flat
+    from dg_plugin.batching import collate_pairs
+
+    rows = []
+    for pair in street_pairs():
+        flat = _side_to_flat(pair["image0"], "0", torch.device("cpu"))
+        flat.update(_side_to_flat(pair["image1"], "1", torch.device("cpu")))
+        with torch.no_grad():
+            pred = matcher.matcher(collate_pairs([flat]))
+        out = onnx_matcher(pair)
+        rows.append({
+            "keypoints": [len(pair["image0"]["keypoints"]), len(pair["image1"]["keypoints"])],
+            "num_matches": int((pred["matches0"] > -1).sum()),
+            "same_matches0": bool(torch.equal(pred["matches0"], out["matches0"])),
+            "same_matches1": bool(torch.equal(pred["matches1"], out["matches1"])),
+            "max_score_difference": float(max(
+                (pred["matching_scores0"] - out["matching_scores0"]).abs().max(),
+                (pred["matching_scores1"] - out["matching_scores1"]).abs().max())),
+            "max_log_assignment_difference": float(
+                (pred["log_assignment"][0] - out["log_assignment"]).abs().max()),
+        })
+        print(json.dumps(rows[-1]))
+    return rows
+
+
 def timed(function: Callable[[], object], repeats: int) -> list[float]:
     function()  # warm-up
     times = []
@@ -68,6 +115,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     parser.add_argument("--keypoints", type=int, nargs="+", default=[1024, 2048])
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--street", action="store_true",
+                        help="agreement on rendered street pairs instead of latency")
     args = parser.parse_args(argv)
 
     torch.set_num_threads(args.threads)
@@ -77,6 +126,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     with tempfile.TemporaryDirectory() as folder:
         dg_plugin.export_matcher(matcher, folder, onnx=True)
         onnx_matcher = OnnxMatcher(Path(folder) / "dynamicglue.onnx", threads=args.threads)
+        if args.street:
+            return street_agreement(matcher, onnx_matcher)
         for num_keypoints in args.keypoints:
             pair = random_pair(num_keypoints)
             torch_out, onnx_out = matcher(pair), onnx_matcher(pair)
