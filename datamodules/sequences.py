@@ -262,7 +262,8 @@ class SequenceDataModule(PairDataModule):
         root: the dataset folder (``data.root``).
         cache_dir: root of the label cache.
         features: the features config (``name`` + :func:`dg_plugin.features.extract` kwargs).
-        descriptor_dim: descriptor size of the features (the models' ``input_dim`` reads it).
+        descriptor_dim: descriptor size of the features (the models' ``input_dim`` reads it);
+            extraction fails when the extractor gives another size.
         train_sequences, val_sequences, test_sequences: names or ``fnmatch`` patterns; null
             train = every sequence in neither val nor test.
         max_frames: keep the first this many frames of every sequence (after ``frame_step``);
@@ -305,10 +306,14 @@ class SequenceDataModule(PairDataModule):
             raise ValueError(f"need frame_step >= 1 and max_frames >= 2 (or null), got "
                              f"{frame_step} and {max_frames}")
         self.cache_root = Path(cache_dir) / self.dataset
-        # descriptor_dim is a model-side key; street's CachedFeatures keeps it out of the
-        # cache key, so drop it here too and both datamodules share extracted features.
-        features = {k: v for k, v in dict(features or DEFAULT_FEATURES).items()
-                    if k != "descriptor_dim"}
+        # CachedFeatures checks descriptor_dim (keeping it out of its cache key), so features
+        # extracted for data=street are reused here.
+        features = dict(features or DEFAULT_FEATURES)
+        if descriptor_dim is not None:
+            if features.get("descriptor_dim", descriptor_dim) != descriptor_dim:
+                raise ValueError(f"data descriptor_dim {descriptor_dim} differs from the features "
+                                 f"config's descriptor_dim {features['descriptor_dim']}")
+            features["descriptor_dim"] = descriptor_dim
         self.features_fn = CachedFeatures(features, Path(cache_dir) / "street" / "features")
         self.label_config = LabelConfig(match_px=match_px, unmatchable_px=unmatchable_px,
                                         interpolation=interpolation)

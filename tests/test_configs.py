@@ -39,9 +39,14 @@ def test_ablation_configs_switch_one_key(compose_cfg):
             {k: v for k, v in base.items() if k != key}
 
 
+# Real datasets need data.root (an existing folder; sequences are only read in prepare_data).
+NEEDS_ROOT = {"folder", "hilti", "tum4seasons", "waymo"}
+
+
 @pytest.mark.parametrize("name", DATA_CONFIGS)
-def test_data_config_instantiates(compose_cfg, name):
-    cfg = compose_cfg([f"data={name}"] + (SMALL_DATA if name == "points" else []))
+def test_data_config_instantiates(compose_cfg, name, tmp_path):
+    cfg = compose_cfg([f"data={name}"] + (SMALL_DATA if name == "points" else []) +
+                      ([f"data.root={tmp_path}"] if name in NEEDS_ROOT else []))
     datamodule = hydra.utils.instantiate(cfg.data)
     if name in registry.list_datamodules():
         assert isinstance(datamodule, registry.get_datamodule_class(name))

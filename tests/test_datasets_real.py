@@ -381,6 +381,11 @@ def test_hilti_bag_rectified_and_poses_recovered(tmp_path):
     assert name == "exp01_construction_ground_level" and seq.num_frames == 6
     np.testing.assert_allclose(seq.poses, poses, atol=1e-9)
     assert seq.baseline == pytest.approx(0.11, abs=0.005)
+    # Label workers get the sequence pickled: it must come back readable.
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(seq))
+    np.testing.assert_array_equal(copy.frame(2).image_right, seq.frame(2).image_right)
     # The rectified image matches the pinhole rendering it was distorted from (inside the
     # borders the fisheye round trip resamples twice).
     frame = seq.frame(3)
