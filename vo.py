@@ -82,9 +82,11 @@ def build_matcher(cfg: DictConfig, name: str) -> tuple[Any, str | None]:
     from dg_plugin.api import load_matcher
 
     ckpt = checkpoint_for(cfg, name)
+    overrides = OmegaConf.to_container(cfg.get("matcher_overrides") or {}, resolve=True)
     if ckpt is not None:
-        return load_matcher(ckpt, device=cfg.device), ckpt
-    conf = OmegaConf.to_container(cfg.model.get("matcher_conf") or {}, resolve=True)
+        return load_matcher(ckpt, device=cfg.device, **overrides), ckpt
+    conf = {**OmegaConf.to_container(cfg.model.get("matcher_conf") or {}, resolve=True),
+            **overrides}
     matcher = load_matcher(str(cfg.model.matcher), device=cfg.device, **conf)
     if any(True for _ in matcher.parameters()) and not cfg.get("allow_untrained"):
         raise ValueError(f"model={name} has weights to learn but no checkpoint was given: pass "

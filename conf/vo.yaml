@@ -19,6 +19,7 @@ ckpts:                    # model choice -> checkpoint for multiruns (others: +c
   dynamicglue_cpu: null
 ckpt_sweep: null          # a train.py multirun folder: model X uses *_X/checkpoints/last.ckpt
 allow_untrained: false    # run a learned matcher with random weights (smoke tests only)
+matcher_overrides: {}     # matcher arguments over the checkpoint's, e.g. {filter_threshold: 0.01}
 device: cpu               # where the matcher runs: cpu | cuda
 model_name: null          # name in the outputs; null = the model= choice
 
