@@ -189,3 +189,34 @@ def test_committed_tiny_model_exports_to_the_same_matches(tmp_path):
     assert torch.equal(out["matches1"], expected["matches1"])
     torch.testing.assert_close(out["matching_scores0"], expected["matching_scores0"], rtol=0,
                                atol=1e-4)
+
+
+def _degenerate_pair(case: str) -> dict:
+    generator = torch.Generator().manual_seed(3)
+    K = torch.tensor([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    n = 14
+    line = torch.linspace(0, 300, n)[:, None]
+    descriptors0 = torch.randn(n, 128, generator=generator)
+    descriptors1 = torch.randn(n, 128, generator=generator)
+    keypoints0 = torch.rand(n, 2, generator=generator) * 400
+    keypoints1 = torch.rand(n, 2, generator=generator) * 400
+    if case == "collinear":  # no fundamental matrix: the fallback edge features
+        keypoints0, keypoints1 = torch.cat([line, line * 0.5 + 3], 1), torch.cat(
+            [line + 2, line * 0.5], 1)
+    elif case == "one_pixel":  # every distance ties
+        keypoints0, keypoints1 = torch.full((n, 2), 50.0), torch.full((n, 2), 60.0)
+    else:  # every similarity ties
+        descriptors0, descriptors1 = torch.ones(n, 128), torch.ones(n, 128)
+    return {"image0": {"keypoints": keypoints0, "descriptors": descriptors0, "timestamp": 0.0,
+                       "K": K},
+            "image1": {"keypoints": keypoints1, "descriptors": descriptors1, "timestamp": 0.1,
+                       "K": K}}
+
+
+@pytest.mark.parametrize("case", ["collinear", "one_pixel", "equal_descriptors"])
+def test_onnxruntime_equals_pytorch_on_degenerate_pairs(small_exported, case):
+    matcher, onnx_matcher = small_exported
+    pair = _degenerate_pair(case)
+    out = onnx_matcher(pair)
+    assert torch.isfinite(out["log_assignment"]).all()
+    assert_same_output(out, reference(matcher, pair))
