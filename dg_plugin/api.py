@@ -30,11 +30,15 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
+from dg_plugin import __version__
 from dg_plugin.batching import collate_pairs, pair_slices
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 STATE_DICT_PREFIX = "matcher."
+# Version of the exported-folder layout (config.json keys, weights file); bump on a change that
+# older readers cannot load.
+FORMAT_VERSION = 1
 
 
 class UnsafeCheckpointError(pickle.UnpicklingError):
@@ -127,6 +131,13 @@ def _from_folder(folder: Path, overrides: Mapping[str, Any]) -> "PairMatcher":
             raise FileNotFoundError(f"{folder} is not an exported matcher: {path.name} is missing "
                                     f"(write one with `python -m dg_plugin.export CKPT {folder}`)")
     config = json.loads(config_path.read_text())
+    format_version = config.get("format_version", FORMAT_VERSION)
+    if not isinstance(format_version, int) or format_version > FORMAT_VERSION:
+        raise ValueError(f"{config_path} has format_version {format_version!r} but this "
+                         f"dg_plugin ({__version__}) reads format_version <= "
+                         f"{FORMAT_VERSION}; upgrade dg_plugin")
+    if "matcher" not in config:
+        raise ValueError(f"{config_path} does not name its matcher (key 'matcher')")
     conf = dict(config.get("matcher_conf") or {})
     conf.update(overrides)
     matcher = _build(config["matcher"], conf, load_file(str(weights_path)),

@@ -29,10 +29,8 @@ import torch
 from torch import Tensor, nn
 
 import dg_plugin
-from dg_plugin.api import CONFIG_FILE, WEIGHTS_FILE, PairMatcher, load_matcher
+from dg_plugin.api import CONFIG_FILE, FORMAT_VERSION, WEIGHTS_FILE, PairMatcher, load_matcher
 from dg_plugin.io import write_atomic
-
-FORMAT_VERSION = 1
 
 
 def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,

@@ -1,4 +1,4 @@
-"""The whole of DynamicGlue as one ONNX graph with dynamic keypoint counts, and an onnxruntime matcher.
+"""The whole of DynamicGlue as one ONNX graph with dynamic keypoint counts; an onnxruntime matcher.
 
 ::
 

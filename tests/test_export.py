@@ -62,14 +62,24 @@ def test_edited_config_is_a_named_mismatch(exported, tmp_path):
         dg_plugin.load_matcher(folder)
 
 
+def test_folder_of_a_newer_format_is_refused_with_both_versions(exported, tmp_path):
+    config = json.loads((exported / "config.json").read_text())
+    config["format_version"] = 2
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    (tmp_path / "model.safetensors").write_bytes((exported / "model.safetensors").read_bytes())
+    with pytest.raises(ValueError, match=r"format_version 2 but this dg_plugin \(0\.1\.0\) "
+                                         r"reads format_version <= 1"):
+        dg_plugin.load_matcher(tmp_path)
+
+
 def test_folder_without_weights_says_what_is_missing(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({"matcher": "mnn", "matcher_conf": {}}))
     with pytest.raises(FileNotFoundError, match="model.safetensors is missing"):
         dg_plugin.load_matcher(tmp_path)
 
 
-def test_cli_onnx_exports_the_whole_model_equal_to_the_checkpoint(dg_module_and_checkpoint,  # noqa: F811
-                                                                  tmp_path):
+def test_cli_onnx_exports_the_whole_model_equal_to_the_checkpoint(
+        dg_module_and_checkpoint, tmp_path):  # noqa: F811
     pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
     from dg_plugin.onnx import OnnxMatcher

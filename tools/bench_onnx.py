@@ -1,4 +1,4 @@
-"""CPU latency of DynamicGlue in PyTorch and in onnxruntime, and their agreement, per keypoint count.
+"""CPU latency of DynamicGlue in PyTorch and in onnxruntime and their agreement, per keypoint count.
 
 ::
 
