@@ -6,9 +6,9 @@
     python tools/bench_onnx.py --street     # agreement only, on rendered street pairs (SIFT)
 
 The model has the default architecture (``conf/model/dynamicglue.yaml``: width 256, 9 layers,
-4 heads, k = 10) with 128-D (SIFT-sized) input descriptors, a fixed random initialisation and
-filter threshold 0 (so that the untrained model returns matches to compare),
-since latency does not depend on the weights. Each pair has uniformly random keypoints in a
+4 heads, k = 10) with 128-D (SIFT-sized) input descriptors and a fixed random initialisation
+(latency does not depend on the weights), with filter threshold 0 so that the untrained model
+returns matches to compare. Each pair has uniformly random keypoints in a
 1280x640 image and random unit descriptors, image 1 a noisy copy of image 0's. PyTorch runs
 :func:`dg_plugin.load_matcher` (``fast_path="auto"``, the dense fast path) under
 ``torch.no_grad``; onnxruntime runs the graph of ``python -m dg_plugin.export --onnx``. Both get
