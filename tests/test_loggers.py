@@ -1,0 +1,122 @@
+"""Loggers, progress bar and checkpoint selection: CSV default, wandb offline, TensorBoard images,
+MatchingCheckpoint's monitor and last.ckpt, early stopping."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+import lightning.pytorch as pl
+import pytest
+import torch
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, RichProgressBar
+from torch.utils.data import DataLoader
+
+from callbacks.checkpoint import MatchingCheckpoint
+from callbacks.matching_metrics import MatchingMetrics
+from tests.conftest import SMALL_DATA
+from tests.test_eval import compose_eval
+from train import instantiate_group, train
+
+
+def test_csv_is_the_default_logger_and_rich_shows_progress(compose_cfg, tmp_path):
+    for cfg in (compose_cfg([]), compose_eval([], tmp_path)):
+        assert list(cfg.logger) == ["csv"]
+        callbacks = instantiate_group(cfg.callbacks)
+        assert sum(isinstance(c, RichProgressBar) for c in callbacks) == 1
+
+
+def test_wandb_runs_offline_without_an_account(compose_cfg, monkeypatch, tmp_path: Path):
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    monkeypatch.setenv("WANDB_CONFIG_DIR", str(tmp_path / "config"))
+    monkeypatch.setenv("WANDB_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.netrc with credentials
+    monkeypatch.setenv("WANDB_BASE_URL", "http://127.0.0.1:9")  # any network call would fail
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    cfg = compose_cfg(["model=mnn", "logger=wandb", "callbacks.match_visualizer.num_test_pairs=1"]
+                      + SMALL_DATA)
+    metrics = train(cfg)
+    import wandb
+
+    wandb.finish()
+    runs = list(tmp_path.rglob("offline-run-*"))
+    assert len(runs) == 1, runs
+    # The test metrics and the match picture went into the offline run.
+    history = b"".join(p.read_bytes() for p in runs[0].rglob("*.wandb"))
+    assert b"test/auc@10" in history
+    assert list(runs[0].rglob("test/matches/pair_00*.png"))
+    assert 0.0 <= metrics["test/auc@10"] <= 1.0
+
+
+class _Scripted(pl.LightningModule):
+    """Logs ``val/loss`` = ``losses[epoch]`` (and no pose metrics) and trains a dummy weight."""
+
+    def __init__(self, losses: list[float]) -> None:
+        super().__init__()
+        self.losses = losses
+        self.weight = torch.nn.Parameter(torch.zeros(()))
+
+    def training_step(self, batch, batch_idx):
+        return (self.weight - 1.0) ** 2
+
+    def validation_step(self, batch, batch_idx):
+        self.log("val/loss", self.losses[self.current_epoch])
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+
+def _fit(module: pl.LightningModule, callbacks: list, epochs: int) -> pl.Trainer:
+    trainer = pl.Trainer(accelerator="cpu", max_epochs=epochs, logger=False, callbacks=callbacks,
+                         enable_progress_bar=False, enable_model_summary=False,
+                         num_sanity_val_steps=0)
+    data = DataLoader(torch.zeros(2, 1), batch_size=1)
+    trainer.fit(module, train_dataloaders=data, val_dataloaders=data)
+    return trainer
+
+
+def test_checkpoint_monitors_pose_auc_with_matching_metrics_else_the_loss(tmp_path):
+    with_metrics = MatchingCheckpoint(dirpath=str(tmp_path / "a"), monitor="val/auc@20",
+                                      mode="max")
+    trainer = pl.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False,
+                         callbacks=[with_metrics, MatchingMetrics()])
+    with_metrics.setup(trainer, _Scripted([1.0]), "fit")
+    assert (with_metrics.monitor, with_metrics.mode) == ("val/auc@20", "max")
+
+    alone = MatchingCheckpoint(dirpath=str(tmp_path / "b"), monitor="val/auc@20", mode="max")
+    _fit(_Scripted([3.0, 1.0, 2.0]), [alone], epochs=3)
+    assert (alone.monitor, alone.mode) == ("val/loss", "min")
+    assert Path(alone.best_model_path).name == "epoch=1-step=4.ckpt"  # the lowest loss
+    assert float(alone.best_model_score) == 1.0
+
+
+def test_last_checkpoint_is_the_last_epoch_even_when_it_is_not_the_best(tmp_path):
+    losses = [1.0, 2.0, 3.0]  # only epoch 0 is ever the best
+    ours = MatchingCheckpoint(dirpath=str(tmp_path / "ours"), filename="epoch_{epoch:03d}",
+                              monitor="val/loss", mode="min", save_last=True)
+    _fit(_Scripted(losses), [ours], epochs=3)
+    last = torch.load(tmp_path / "ours" / "last.ckpt", weights_only=True)
+    assert last["epoch"] == 2 and last["global_step"] == 6
+    assert last["state_dict"]["weight"] != 0.0
+    # Lightning's own ModelCheckpoint leaves last.ckpt at the best epoch here (the reason for
+    # MatchingCheckpoint): resuming from it would silently repeat two epochs.
+    stock = ModelCheckpoint(dirpath=str(tmp_path / "stock"), monitor="val/loss", mode="min",
+                            save_last=True)
+    _fit(_Scripted(losses), [stock], epochs=3)
+    assert torch.load(tmp_path / "stock" / "last.ckpt", weights_only=True)["epoch"] == 0
+
+
+def test_early_stopping_is_available_through_config(compose_cfg):
+    cfg = compose_cfg(["callbacks=early_stopping"])
+    callbacks = instantiate_group(cfg.callbacks)
+    stopping = [c for c in callbacks if isinstance(c, EarlyStopping)]
+    assert len(stopping) == 1
+    assert stopping[0].monitor == "val/auc@20" and stopping[0].patience == 3
+    assert any(isinstance(c, MatchingCheckpoint) for c in callbacks)  # the defaults stay
+    module = _Scripted([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    es = hydra.utils.instantiate(cfg.callbacks.early_stopping, monitor="val/loss", mode="min",
+                                 patience=1)
+    trainer = _fit(module, [es], epochs=6)
+    assert trainer.current_epoch == 2  # epoch 1 worse than 0: stop after patience 1
