@@ -73,6 +73,11 @@ def checkpoint_for(cfg: DictConfig, name: str) -> str | None:
     return str(path)
 
 
+def _plain(mapping: DictConfig | None) -> dict[str, Any]:
+    """A config mapping (or None) as a plain dict."""
+    return {} if mapping is None else dict(OmegaConf.to_container(mapping, resolve=True))
+
+
 def build_matcher(cfg: DictConfig, name: str) -> tuple[Any, str | None]:
     """``(PairMatcher, checkpoint or None)`` for ``cfg.model``.
 
@@ -82,11 +87,10 @@ def build_matcher(cfg: DictConfig, name: str) -> tuple[Any, str | None]:
     from dg_plugin.api import load_matcher
 
     ckpt = checkpoint_for(cfg, name)
-    overrides = OmegaConf.to_container(cfg.get("matcher_overrides") or {}, resolve=True)
+    overrides = _plain(cfg.get("matcher_overrides"))
     if ckpt is not None:
         return load_matcher(ckpt, device=cfg.device, **overrides), ckpt
-    conf = {**OmegaConf.to_container(cfg.model.get("matcher_conf") or {}, resolve=True),
-            **overrides}
+    conf = {**_plain(cfg.model.get("matcher_conf")), **overrides}
     matcher = load_matcher(str(cfg.model.matcher), device=cfg.device, **conf)
     if any(True for _ in matcher.parameters()) and not cfg.get("allow_untrained"):
         raise ValueError(f"model={name} has weights to learn but no checkpoint was given: pass "
@@ -105,6 +109,22 @@ class _Features:
 
     def __call__(self, image: np.ndarray) -> dict[str, np.ndarray]:
         return self.cached(image)
+
+
+class FirstFrames:
+    """The first ``num_frames`` frames of a sequence (``max_frames``), same interface."""
+
+    def __init__(self, seq: Any, num_frames: int) -> None:
+        self._seq = seq
+        self.num_frames = min(int(num_frames), int(seq.num_frames))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._seq, name)
+
+    def frame(self, index: int) -> Any:
+        if not 0 <= index < self.num_frames:
+            raise IndexError(f"frame {index} out of range for the first {self.num_frames}")
+        return self._seq.frame(index)
 
 
 def sequence_ground_truth(seq: Any) -> tuple[np.ndarray, float | None]:
@@ -194,6 +214,8 @@ def vo(cfg: DictConfig) -> dict[str, Any]:
     sequences = datamodule.raw_sequences(cfg.split, **options)
     if not sequences:
         raise ValueError(f"data={cfg.data._target_} has no {cfg.split} sequences")
+    if cfg.get("max_frames"):
+        sequences = [(n, FirstFrames(seq, cfg.max_frames)) for n, seq in sequences]
     features = _Features(OmegaConf.to_container(cfg.features, resolve=True),
                          Path(cfg.paths.cache_dir) / "vo" / "features")
     depth_options = OmegaConf.to_container(cfg.depth, resolve=True)

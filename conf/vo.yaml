@@ -11,6 +11,7 @@ defaults:
 task_name: vo             # names the run folder under logs/
 split: test               # raw_sequences(split): for data=street, test = the graded VO sequences
 sequence_options: null    # keyword arguments of raw_sequences, e.g. {num_frames: 40} (street)
+max_frames: null          # use only the first N frames of every sequence (quick runs)
 ckpt_path: null           # checkpoint of the matcher of this run (wins over ckpts)
 ckpts:                    # model choice -> checkpoint for multiruns (others: +ckpts.<name>=...)
   lightglue: null
@@ -19,7 +20,7 @@ ckpts:                    # model choice -> checkpoint for multiruns (others: +c
   dynamicglue_cpu: null
 ckpt_sweep: null          # a train.py multirun folder: model X uses *_X/checkpoints/last.ckpt
 allow_untrained: false    # run a learned matcher with random weights (smoke tests only)
-matcher_overrides: {}     # matcher arguments over the checkpoint's, e.g. {filter_threshold: 0.01}
+matcher_overrides: null   # matcher arguments over the checkpoint's, e.g. {filter_threshold: 0.01}
 device: cpu               # where the matcher runs: cpu | cuda
 model_name: null          # name in the outputs; null = the model= choice
 
