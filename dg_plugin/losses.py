@@ -112,3 +112,31 @@ def batch_nll_loss(log_assignment: list[Tensor], data: dict) -> tuple[Tensor, di
             raise ValueError(f"{key} is needed for the loss but missing from the batch")
     return nll_loss(log_assignment, data["gt_matches0"], data["gt_matches1"], data["ptr0"],
                     data["ptr1"])
+
+
+def token_confidence_loss(confidences: list[Tensor], agreements: list[Tensor]) -> Tensor:
+    """Binary cross-entropy of confidence tokens against "this layer already gives the final
+    answer for this point" (LightGlue's confidence classifier).
+
+    Args:
+        confidences: per (pair, layer) the tokens ``(N,)`` in (0, 1) of the points of one image.
+        agreements: matching ``(N,)`` bool targets, True where the point's match (or its being
+            unmatched) after that layer equals the one after the last layer.
+
+    Returns:
+        The mean over all points of all entries; a zero connected to ``confidences`` when there
+        are no points.
+    """
+    if len(confidences) != len(agreements):
+        raise ValueError(f"{len(confidences)} confidence entries but {len(agreements)} targets")
+    values = [c.reshape(-1) for c in confidences]
+    targets = [a.reshape(-1).to(c.dtype) for a, c in zip(agreements, values)]
+    for value, target in zip(values, targets):
+        if value.shape != target.shape:
+            raise ValueError(f"confidences of shape {tuple(value.shape)} but targets of shape "
+                             f"{tuple(target.shape)}")
+    if not values or sum(v.numel() for v in values) == 0:
+        return sum((v.sum() * 0.0 for v in values), torch.zeros(()))
+    value, target = torch.cat(values), torch.cat(targets)
+    # Tokens are probabilities; clamping keeps log() finite for saturated tokens.
+    return torch.nn.functional.binary_cross_entropy(value.clamp(1e-6, 1 - 1e-6), target)

@@ -7,6 +7,7 @@ import torch
 
 from dg_plugin.batching import collate_pairs
 from dg_plugin.losses import nll_loss
+from dg_plugin.models.dynamicglue import mutual_matches
 from dg_plugin.models.lightglue import LightGlue, load_kornia_state_dict
 
 SIZE = torch.tensor([320.0, 240.0])
@@ -167,7 +168,8 @@ def test_deep_supervision_loss_is_the_mean_of_per_layer_nll():
     per_layer = [nll_loss(layer, batch["gt_matches0"], batch["gt_matches1"], batch["ptr0"],
                           batch["ptr1"])[0] for layer in layers]
     assert not torch.allclose(per_layer[0], per_layer[-1])
-    torch.testing.assert_close(loss, torch.stack(per_layer).mean())
+    torch.testing.assert_close(terms["loss/nll"], torch.stack(per_layer).mean().detach())
+    torch.testing.assert_close(loss, torch.stack(per_layer).mean() + terms["loss/confidence"])
     torch.testing.assert_close(terms["loss/last_layer"], per_layer[-1].detach())
     assert pred["log_assignment"][0] is layers[-1][0]
     loss.backward()
@@ -182,3 +184,44 @@ def test_wrong_descriptor_dim_names_both_dims():
     del pair["image_size1"]
     with pytest.raises(ValueError, match="image_size1"):
         model(pair)
+
+
+def test_confidence_loss_is_the_bce_of_tokens_against_agreement_with_the_last_layer():
+    torch.manual_seed(1)
+    model = LightGlue(**SMALL).train()
+    pair = random_pair(10, 12, 0)
+    pair["gt_matches0"] = torch.full((10,), -1)
+    pair["gt_matches1"] = torch.full((12,), -1)
+    batch = collate_pairs([pair])
+    pred = model(batch)
+    _, terms = model.loss(pred, batch)
+    layers = pred["layer_log_assignments"]
+    # By hand: mutual maxima of each head vs the last head, BCE of the detached tokens.
+    final = mutual_matches(layers[-1][0][:-1, :-1], model.filter_threshold)
+    expected, count = 0.0, 0
+    for layer in range(model.n_layers - 1):
+        current = mutual_matches(layers[layer][0][:-1, :-1], model.filter_threshold)
+        tokens = pred["token_confidences"][0][layer]
+        for side in (0, 1):
+            target = (current[side] == final[side]).float()
+            token = tokens[side].detach()
+            expected += float(-(target * token.log() + (1 - target) * (1 - token).log()).sum())
+            count += target.numel()
+    assert float(terms["loss/confidence"]) == pytest.approx(expected / count, rel=1e-5)
+
+
+def test_confidence_loss_trains_only_the_classifier():
+    torch.manual_seed(2)
+    model = LightGlue(**SMALL).train()
+    pair = random_pair(10, 12, 0)
+    pair["gt_matches0"] = torch.full((10,), -2)  # no labels: the NLL is a connected zero
+    pair["gt_matches1"] = torch.full((12,), -2)
+    batch = collate_pairs([pair])
+    pred = model(batch)
+    loss, terms = model.loss(pred, batch)
+    assert float(terms["loss/confidence"]) > 0
+    loss.backward()
+    assert model.confidence[0].weight.grad.abs().sum() > 0
+    for name, parameter in model.named_parameters():
+        if not name.startswith("confidence."):
+            assert parameter.grad is None or parameter.grad.abs().sum() == 0, name

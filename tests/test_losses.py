@@ -78,3 +78,15 @@ def test_loss_rejects_out_of_range_labels():
     with pytest.raises(ValueError, match="gt_matches0"):
         nll_loss([_assignment([[-1.0, -0.2], [-0.6, 0.0]])], torch.tensor([3]), torch.tensor([0]),
                  torch.tensor([0, 1]), torch.tensor([0, 1]))
+
+
+def test_token_confidence_loss_is_the_bce_and_rejects_mismatched_targets():
+    from dg_plugin.losses import token_confidence_loss
+
+    tokens = [torch.tensor([0.9, 0.2]), torch.tensor([0.5])]
+    targets = [torch.tensor([True, False]), torch.tensor([True])]
+    expected = -(math.log(0.9) + math.log(0.8) + math.log(0.5)) / 3
+    assert float(token_confidence_loss(tokens, targets)) == pytest.approx(expected)
+    assert float(token_confidence_loss([torch.zeros(0)], [torch.zeros(0, dtype=bool)])) == 0.0
+    with pytest.raises(ValueError, match="targets of shape"):
+        token_confidence_loss([torch.tensor([0.5, 0.5])], [torch.tensor([True])])

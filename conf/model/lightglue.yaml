@@ -9,6 +9,7 @@ matcher_conf:
   filter_threshold: 0.1         # minimum assignment probability of a match
   depth_confidence: 0.95        # inference early stopping: ratio of confident points; -1 disables
   width_confidence: 0.99        # inference point pruning: prune if matchability <= 1 - this; -1 disables
+  confidence_loss_weight: 1.0   # weight of the confidence-token BCE in the training loss (0: untrained tokens)
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true

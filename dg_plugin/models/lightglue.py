@@ -27,6 +27,10 @@ With ``width_confidence > 0`` a point is pruned when its matchability ``sigma_i`
 ``l`` is at most ``1 - width_confidence`` and it is confident (a point is never pruned on an
 unconfident token; without early stopping there are no tokens and matchability alone decides).
 A pruned point is unmatched: its row of ``log_assignment`` holds ``-inf`` and its dustbin entry 0.
+
+Training: the NLL after every layer (deep supervision) plus the confidence classifier's binary
+cross-entropy, whose target for a point after layer ``l`` is whether head ``l`` already gives it
+the same match (or none) as the last head, as LightGlue trains its tokens.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dg_plugin.batching import ensure_batched, pair_slices
-from dg_plugin.losses import deep_supervision_nll_loss, nll_loss
+from dg_plugin.losses import deep_supervision_nll_loss, nll_loss, token_confidence_loss
 from dg_plugin.models.base import Matcher, check_heads, check_pair_inputs, input_projection
 from dg_plugin.models.dynamicglue import AssignmentHead, mutual_matches
 
@@ -178,13 +182,15 @@ class LightGlue(Matcher):
         filter_threshold: minimum ``P_ij`` of a returned match.
         depth_confidence: early-stopping ratio of confident points; -1 disables.
         width_confidence: prune points with matchability ``<= 1 - width_confidence``; -1 disables.
+        confidence_loss_weight: weight of the confidence classifier's loss (0: not trained).
     """
 
     trainable = True
 
     def __init__(self, *, descriptor_dim: int = 256, input_dim: int | None = None,
                  n_layers: int = 9, num_heads: int = 4, filter_threshold: float = 0.1,
-                 depth_confidence: float = 0.95, width_confidence: float = 0.99) -> None:
+                 depth_confidence: float = 0.95, width_confidence: float = 0.99,
+                 confidence_loss_weight: float = 1.0) -> None:
         super().__init__()
         check_heads(descriptor_dim, num_heads)
         self.descriptor_dim = descriptor_dim
@@ -194,6 +200,7 @@ class LightGlue(Matcher):
         self.filter_threshold = filter_threshold
         self.depth_confidence = depth_confidence
         self.width_confidence = width_confidence
+        self.confidence_loss_weight = confidence_loss_weight
 
         self.input_projection = input_projection(self.input_dim, descriptor_dim)
         self.positional_encoding = RotaryEncoding(2, descriptor_dim // num_heads)
@@ -236,7 +243,10 @@ class LightGlue(Matcher):
         if n == 0 or m == 0:  # nothing to attend to: no layer runs
             assignment = self.heads[-1](x0, x1)[0]
             return {"log_assignment": assignment, "layers": [assignment] * self.n_layers,
-                    "stop": self.n_layers, "layers0": layers0, "layers1": layers1}
+                    "stop": self.n_layers, "layers0": layers0, "layers1": layers1,
+                    "tokens": [(self._token_confidence(layer, x0),
+                                self._token_confidence(layer, x1))
+                               for layer in range(self.n_layers - 1)]}
         rotation0 = self.positional_encoding(normalize_keypoints_lightglue(keypoints0, size0))
         rotation1 = self.positional_encoding(normalize_keypoints_lightglue(keypoints1, size1))
         adaptive = self._adaptive()
@@ -245,10 +255,14 @@ class LightGlue(Matcher):
         index0 = torch.arange(n, device=x0.device)
         index1 = torch.arange(m, device=x0.device)
         per_layer: list[Tensor] = []
+        tokens: list[tuple[Tensor, Tensor]] = []
         for layer in range(self.n_layers):
             x0, x1 = self.layers[layer](x0, x1, rotation0, rotation1)
             if not adaptive:
                 per_layer.append(self.heads[layer](x0, x1)[0])
+                if layer < self.n_layers - 1:  # the tokens the confidence loss trains
+                    tokens.append((self._token_confidence(layer, x0),
+                                   self._token_confidence(layer, x1)))
                 continue
             if layer == self.n_layers - 1:
                 break
@@ -272,7 +286,7 @@ class LightGlue(Matcher):
         layers1.clamp_(max=stop)
         if not adaptive:
             return {"log_assignment": per_layer[-1], "layers": per_layer, "stop": stop,
-                    "layers0": layers0, "layers1": layers1}
+                    "layers0": layers0, "layers1": layers1, "tokens": tokens}
         kept = self.heads[layer](x0, x1)[0]
         if index0.numel() == n and index1.numel() == m:
             assignment = kept
@@ -298,7 +312,7 @@ class LightGlue(Matcher):
                                  f"is needed to normalise the keypoints")
         outputs: dict[str, list[Tensor]] = {key: [] for key in (
             "matches0", "matches1", "matching_scores0", "matching_scores1", "layers0", "layers1")}
-        log_assignment, per_layer, stops = [], [], []
+        log_assignment, per_layer, stops, tokens = [], [], [], []
         for b, (pair0, pair1) in enumerate(zip(pair_slices(data["ptr0"]),
                                                pair_slices(data["ptr1"]))):
             result = self._match_pair(data["keypoints0"][pair0], data["keypoints1"][pair1],
@@ -306,6 +320,7 @@ class LightGlue(Matcher):
                                       data["image_size0"][b], data["image_size1"][b])
             log_assignment.append(result["log_assignment"])
             per_layer.append(result["layers"])
+            tokens.append(result.get("tokens"))
             stops.append(result["stop"])
             matches = mutual_matches(result["log_assignment"][:-1, :-1], self.filter_threshold)
             for key, value in zip(("matches0", "matches1", "matching_scores0",
@@ -319,20 +334,48 @@ class LightGlue(Matcher):
         if all(layers is not None for layers in per_layer):
             pred["layer_log_assignments"] = [[layers[i] for layers in per_layer]
                                              for i in range(self.n_layers)]
+            pred["token_confidences"] = tokens
         return pred
+
+    def confidence_targets(self, pred: dict[str, Any]) -> tuple[list[Tensor], list[Tensor]]:
+        """Tokens and targets of :func:`dg_plugin.losses.token_confidence_loss`.
+
+        For every pair, layer ``l < L - 1`` and image, the target of a point is whether the
+        mutual-max match of head ``l`` (``-1`` when unmatched, same ``filter_threshold``) equals
+        that of the last head, as LightGlue trains its confidence classifier.
+        """
+        confidences, agreements = [], []
+        for b, pair_tokens in enumerate(pred["token_confidences"]):
+            final = mutual_matches(pred["layer_log_assignments"][-1][b][:-1, :-1].detach(),
+                                   self.filter_threshold)
+            for layer, (token0, token1) in enumerate(pair_tokens):
+                current = mutual_matches(pred["layer_log_assignments"][layer][b][:-1, :-1]
+                                         .detach(), self.filter_threshold)
+                confidences += [token0, token1]
+                agreements += [current[0] == final[0], current[1] == final[1]]
+        return confidences, agreements
 
     def loss(self, pred: dict[str, Any], data: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
         """Deep supervision: :func:`dg_plugin.losses.nll_loss` after every layer, averaged
-        (:func:`dg_plugin.losses.deep_supervision_nll_loss`). Without per-layer outputs (an
-        adaptive inference pass) the NLL of the final ``log_assignment``."""
+        (:func:`dg_plugin.losses.deep_supervision_nll_loss`), plus ``confidence_loss_weight``
+        times the confidence classifier's BCE (:meth:`confidence_targets`; the tokens see
+        detached features, so this term trains only the classifier). Without per-layer outputs
+        (an adaptive inference pass) the NLL of the final ``log_assignment``."""
         data = ensure_batched(data)
         for key in ("gt_matches0", "gt_matches1"):
             if key not in data:
                 raise ValueError(f"{key} is needed for the loss but missing from the batch")
         args = (data["gt_matches0"], data["gt_matches1"], data["ptr0"], data["ptr1"])
-        if "layer_log_assignments" in pred:
-            return deep_supervision_nll_loss(pred["layer_log_assignments"], *args)
-        return nll_loss(pred["log_assignment"], *args)
+        if "layer_log_assignments" not in pred:
+            return nll_loss(pred["log_assignment"], *args)
+        nll, terms = deep_supervision_nll_loss(pred["layer_log_assignments"], *args)
+        if self.n_layers < 2 or self.confidence_loss_weight == 0:
+            return nll, terms
+        confidence = token_confidence_loss(*self.confidence_targets(pred))
+        total = nll + self.confidence_loss_weight * confidence
+        terms = {**terms, "loss/nll": nll.detach(), "loss/confidence": confidence.detach(),
+                 "loss/total": total.detach()}
+        return total, terms
 
 
 def load_kornia_state_dict(model: LightGlue, state_dict: dict[str, Tensor]) -> None:
