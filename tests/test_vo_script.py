@@ -145,3 +145,17 @@ def test_descriptor_size_mismatch_is_named_before_running(mnn_run, tmp_path):
         cfg.paths.cache_dir = mnn_run[2].paths.cache_dir  # the sequences rendered for mnn_run
     with pytest.raises(ValueError, match="expects 64-d descriptors but features=sift gives 128"):
         vo(cfg)
+
+
+def test_max_frames_and_matcher_overrides(mnn_run, tmp_path):
+    from vo import build_matcher, vo
+
+    cfg = compose_vo(["model=mnn", "max_frames=3", "matcher_overrides={ratio_threshold: 0.9}"]
+                     + SMALL, tmp_path)
+    with open_dict(cfg):
+        cfg.paths.cache_dir = mnn_run[2].paths.cache_dir
+    matcher, ckpt = build_matcher(cfg, "mnn")
+    assert ckpt is None and matcher.conf["ratio_threshold"] == 0.9
+    report = vo(cfg)
+    assert {m["num_frames"] for m in report["sequences"].values()} == {3}
+    assert len(read_tum(Path(cfg.paths.output_dir) / "trajectory_street_low.txt").poses) == 3
