@@ -12,6 +12,8 @@ import pytest
 import datamodules.street as street
 from datamodules.street import CachedFeatures, StreetDataModule, read_pair
 from dg_plugin.labels import load_pair_arrays
+from dg_plugin.labels.protocol import instance_moved
+from dg_plugin.sim import load_sequence
 from make_labels import REPORT_KEYS, make_labels
 
 TINY = dict(num_train_sequences=1, num_val_sequences=1, num_test_sequences=1, num_frames=6,
@@ -90,9 +92,12 @@ def test_batches_are_consistent_and_evaluation_moving_comes_from_truth(prepared)
                 assert (gt1[gt0[matched]] == matched).all()
                 assert ((gt1 >= 0).sum() == len(matched))
                 arrays = load_pair_arrays(path)
-                seq_dir = Path(batch["image_path0"][b]).parents[1]
-                info = json.loads((seq_dir / "instances.json").read_text())
-                truly_moving = [item["id"] for item in info if item["is_moving"]]
+                # Truth per pair: instances that moved more than MIN_TRUE_MOTION between the
+                # two frames, from the renderer's poses on disk.
+                seq = load_sequence(Path(batch["image_path0"][b]).parents[1])
+                moved = instance_moved(seq, seq.frame(int(arrays["index0"])),
+                                       seq.frame(int(arrays["index1"])))
+                truly_moving = [key for key, value in moved.items() if value]
                 truth0 = np.isin(arrays["instance0"], truly_moving) & \
                     (batch["pair_kind"][b] == "temporal")
                 assert np.array_equal(batch["moving_gt0"][s0].numpy(), truth0)
@@ -159,6 +164,19 @@ def test_make_labels_writes_the_quality_report(prepared, cache_dir, compose_cfg)
         assert {"temporal", "stereo"} == set(quality["by_kind"])
     # With exact depth the labels only differ from the reference by its stricter occlusion test.
     assert written["quality"]["gt"]["match_precision"] > 0.95
+    # The sweep recomputes the Chamfer test on its own; at the configured threshold it must
+    # agree with the instance counts of the labels themselves.
+    threshold = str(prepared.label_config.moving.threshold)
+    for source, variants in written["moving_sweep"].items():
+        assert set(variants) == {"paper_mean", "covisible_mean", "covisible_p75", "configured"}
+        for variant in variants.values():
+            assert variant["decided"] <= variant["instances"]
+            recalls = [v["recall_all"] for v in variant["thresholds"].values()]
+            assert all(a >= b for a, b in zip(recalls, recalls[1:]) if a is not None)
+        configured = variants["configured"]["thresholds"][threshold]
+        quality = written["quality"][source]
+        assert configured["precision"] == quality["moving_instance_precision"]
+        assert configured["recall"] == quality["moving_instance_recall"]
 
 
 def test_train_config_defaults_to_street_and_input_dim_follows_the_features(tmp_path):
