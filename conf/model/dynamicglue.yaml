@@ -13,7 +13,7 @@ matcher_conf:
   use_time: true                # include t_j - t_i in the edge features
   pair_norm: true               # PairNorm after every layer
   iterative: false              # rebuild cross-edges from the current embeddings each layer
-  fast_path: auto               # auto | pyg | fast: dense k-neighbour attention when the graph is regular
+  fast_path: auto               # auto | pyg | fast | compiled: dense k-neighbour attention when the graph is regular (compiled: torch.compile, inference)
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true
