@@ -2,7 +2,7 @@
 # Tests one matcher on the test split; a learned matcher needs weights (ckpt_path or ckpts).
 defaults:
   - _self_
-  - data: points          # dataset: conf/data/<name>.yaml
+  - data: street          # dataset: conf/data/<name>.yaml (as conf/train.yaml)
   - model: mnn            # matcher: conf/model/<name>.yaml (its weights come from ckpt_path)
   - features: sift        # keypoints + descriptors of image datasets: conf/features/<name>.yaml
   - callbacks: eval       # metrics, match pictures, progress bar (no checkpoints)

@@ -301,6 +301,7 @@ def draw_moving_bars(values: dict[str, tuple[float, float]],
           x_label="left bar: M_mov, right bar: K_mov (lower is better)", y_label="%",
           title="matches / keypoints on moving objects",
           y_format="{:.0%}" if frame.y_max <= 1 else "{:.1f}")
+    label_text = list(values)
     for i, (m_mov, k_mov) in enumerate(values.values()):
         colour = PALETTE[i % len(PALETTE)]
         darker = tuple(int(c * 0.6) for c in colour)
@@ -312,6 +313,9 @@ def draw_moving_bars(values: dict[str, tuple[float, float]],
             text = f"{100 * value:.1f}"
             cv2.putText(canvas, text, (top_left[0], top_left[1] - 4), _FONT, 0.35, (0, 0, 0), 1,
                         cv2.LINE_AA)
+        column, row = frame.to_pixel(i + 0.1, 0.0)
+        cv2.putText(canvas, label_text[i][:14], (column, row + 16), _FONT, 0.35, (0, 0, 0), 1,
+                    cv2.LINE_AA)
     _legend(canvas, frame, list(values))
     return canvas
 

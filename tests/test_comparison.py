@@ -131,3 +131,31 @@ def test_bar_heights_are_the_moving_ratios():
         assert tuple(int(v) for v in image[row + 2, column]) == colour
         top = frame.to_pixel(x, value + 0.1)
         assert tuple(int(v) for v in image[top[1], top[0]]) != colour
+
+
+@pytest.mark.slow
+def test_training_multirun_writes_the_same_table(tmp_path):
+    """``python train.py -m``: a baseline and a one-epoch tiny DynamicGlue, one row each."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT, SMALL_DATA
+
+    sweep = tmp_path / "sweep"
+    command = [sys.executable, "train.py", "-m", "model=mnn,dynamicglue", "data=points",
+               "+model_overrides.dynamicglue.matcher_conf={descriptor_dim:32,n_layers:1,"
+               "num_heads:2,input_dim:256}", "trainer.max_epochs=1",
+               "callbacks.match_visualizer.num_val_pairs=0", f"hydra.sweep.dir={sweep}",
+               *SMALL_DATA]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 0, done.stderr[-3000:]
+    runs = comparison.table_order(comparison.find_runs(sweep))
+    assert [r.model for r in runs] == ["mnn", "dynamicglue"]
+    with open(sweep / "comparison.csv") as f:
+        rows = list(csv.DictReader(f))
+    for row, run in zip(rows, runs):
+        assert float(row["AUC@20"]) == pytest.approx(100 * run.metrics["auc@20"])
+        assert float(row["pairs"]) == 8
+    assert (sweep / "1_dynamicglue" / "checkpoints" / "last.ckpt").is_file()

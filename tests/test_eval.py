@@ -21,7 +21,7 @@ from eval import evaluate, load_module, resolve_checkpoint
 from tests.conftest import CONF_DIR, ROOT, SMALL_DATA, SMALL_DG, compose_train
 from train import train
 
-EVAL_DATA = ["data.num_test=8", "data.batch_size=4", "data.num_points=60"]
+EVAL_DATA = ["data=points", "data.num_test=8", "data.batch_size=4", "data.num_points=60"]
 
 
 def compose_eval(overrides: list[str], output_dir: Path) -> DictConfig:
@@ -83,7 +83,8 @@ def trained_run(tmp_path_factory) -> tuple[Path, dict[str, float]]:
 
 def test_checkpoint_evaluation_reproduces_the_training_test(trained_run, tmp_path):
     run_dir, train_metrics = trained_run
-    cfg = compose_eval(["model=dynamicglue", f"ckpt_path={run_dir}"] + SMALL_DATA, tmp_path)
+    cfg = compose_eval(["model=dynamicglue", f"ckpt_path={run_dir}", "data=points"] + SMALL_DATA,
+                       tmp_path)
     metrics = evaluate(cfg)
     # Same weights, same test split: the numbers of train.py's own test after fitting.
     for key in ("test/auc@10", "test/precision", "test/matching_score", "test/k_mov",
@@ -93,7 +94,8 @@ def test_checkpoint_evaluation_reproduces_the_training_test(trained_run, tmp_pat
 
 def test_checkpoint_of_another_matcher_is_refused(trained_run, tmp_path):
     run_dir, _ = trained_run
-    cfg = compose_eval(["model=lightglue", f"ckpt_path={run_dir}"] + SMALL_DATA, tmp_path)
+    cfg = compose_eval(["model=lightglue", f"ckpt_path={run_dir}", "data=points"] + SMALL_DATA,
+                       tmp_path)
     with pytest.raises(ValueError, match="holds matcher 'dynamicglue'"):
         evaluate(cfg)
 

@@ -22,12 +22,3 @@ hydra:
 
 trainer:
   max_epochs: 20                  # training epochs per learned model
-
-# SIFT descriptors are 128-d: the learned matchers project them to their width.
-model_overrides:
-  lightglue:
-    matcher_conf: {input_dim: 128}
-  superglue:
-    matcher_conf: {input_dim: 128}
-  dynamicglue:
-    matcher_conf: {input_dim: 128}

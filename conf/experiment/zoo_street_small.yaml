@@ -26,16 +26,17 @@ hydra:
 trainer:
   max_epochs: 3                      # 3 x 35 steps of 8 pairs
 
-# Per-model settings (train.apply_model_overrides): small widths, SIFT's 128-d descriptors.
+# Per-model settings (train.apply_model_overrides): small widths. input_dim follows
+# data.descriptor_dim (128 for SIFT).
 model_overrides:
   lightglue:
-    matcher_conf: {descriptor_dim: 64, n_layers: 3, num_heads: 2, input_dim: 128}
+    matcher_conf: {descriptor_dim: 64, n_layers: 3, num_heads: 2}
     optimizer: {lr: 1.0e-3}
   dynamicglue:
-    matcher_conf: {descriptor_dim: 64, n_layers: 3, num_heads: 2, input_dim: 128}
+    matcher_conf: {descriptor_dim: 64, n_layers: 3, num_heads: 2}
     optimizer: {lr: 1.0e-3}
   superglue:
-    matcher_conf: {descriptor_dim: 64, num_heads: 2, input_dim: 128,
+    matcher_conf: {descriptor_dim: 64, num_heads: 2,
                    gnn_layers: [self, cross, self, cross, self, cross],
                    keypoint_encoder: [32, 64], sinkhorn_iterations: 50}
     optimizer: {lr: 1.0e-3}
