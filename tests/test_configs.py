@@ -69,3 +69,20 @@ def test_wandb_logger_is_offline_without_api_key(compose_cfg, monkeypatch, tmp_p
     assert cfg.logger.wandb.offline is True
     monkeypatch.setenv("WANDB_API_KEY", "x" * 40)
     assert cfg.logger.wandb.offline is False
+
+
+def test_model_overrides_give_each_swept_model_its_own_size(compose_cfg):
+    from train import apply_model_overrides
+
+    cfg = apply_model_overrides(compose_cfg(["experiment=zoo_street_small",
+                                             "model=dynamicglue_no_time"]))
+    # The dynamicglue entry covers the ablation; the ablation's own switch stays.
+    assert cfg.model.matcher_conf.descriptor_dim == 64 and cfg.model.matcher_conf.n_layers == 3
+    assert cfg.model.matcher_conf.use_time is False
+    assert cfg.model.matcher_conf.input_dim == 128  # follows data.descriptor_dim (SIFT)
+    assert cfg.model.optimizer.lr == 1e-3
+    lightglue = apply_model_overrides(compose_cfg(["experiment=zoo_street_small",
+                                                   "model=lightglue"]))
+    assert lightglue.model.matcher_conf.num_heads == 2
+    mnn = compose_cfg(["experiment=zoo_street_small", "model=mnn"])
+    assert apply_model_overrides(mnn) is mnn  # no entry: unchanged
