@@ -1,15 +1,14 @@
 # @package _global_
-# MNN vs LightGlue vs DynamicGlue on the graded street VO sequences, with the checkpoints
-# written by the training commands of docs/vo.md:
-#   python vo.py -m experiment=vo_compare model=mnn,lightglue,dynamicglue_cpu
+# MNN vs LightGlue vs DynamicGlue on the graded street VO sequences, with the checkpoints of the
+# zoo's training sweep (`python train.py experiment=zoo_street_small`, which writes
+# logs/train/multiruns/zoo_street_small/<n>_<model>/checkpoints/last.ckpt):
+#   python vo.py -m experiment=vo_compare model=mnn,lightglue,dynamicglue
 # Writes vo_comparison.md into the sweep folder (logs/vo/multiruns/<date>_<time>/).
+# Other checkpoints: ckpts.<model choice>=<file.ckpt> (wins over ckpt_sweep), see docs/vo.md.
 defaults:
   - override /data: street
   - override /features: sift
 
 tags: [vo, street]
 
-ckpts:                          # model choice -> checkpoint (paths relative to the repository)
-  lightglue: logs/train/vo_lightglue/checkpoints/last.ckpt
-  dynamicglue_cpu: logs/train/vo_dynamicglue/checkpoints/last.ckpt
-  dynamicglue: logs/train/vo_dynamicglue_full/checkpoints/last.ckpt
+ckpt_sweep: logs/train/multiruns/zoo_street_small  # train.py multirun: *_<model>/checkpoints/last.ckpt
