@@ -11,4 +11,4 @@ defaults:
 
 tags: [vo, street]
 
-ckpt_sweep: logs/train/multiruns/zoo_street_small  # train.py multirun: *_<model>/checkpoints/last.ckpt
+ckpt_sweep: logs/train/multiruns/zoo_street_small  # jobs *_<model>/checkpoints/last.ckpt
