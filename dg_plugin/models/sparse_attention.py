@@ -25,10 +25,11 @@ parameters are the ``TransformerConv`` module's own, so state dicts are unchange
 Memory: on these CPUs a freshly allocated large tensor costs more than the arithmetic done on
 it (first-touch page faults), so without autograd the targets run ``chunk_size`` at a time
 through small buffers that are allocated once per forward (:class:`Workspace`) and stay in
-cache; nothing of size ``(E, .)`` is allocated. With autograd the same operations run on the whole
-graph at once (the backward pass needs the gathered blocks). ``compiled=True`` (inference, CPU or
-CUDA) runs the same expression through ``torch.compile``, which fuses the gather, products and
-softmax into one loop.
+cache; nothing of size ``(E, .)`` is allocated. With autograd the layer runs on the whole graph
+in a second, equal form (:func:`_pulled_back_attention`: the query pulled back through the key
+projection, the value projection applied after the weighted sum of the raw ``x``), whose
+backward is a few batched GEMMs. ``compiled=True`` (inference, CPU or CUDA) runs the inference
+expression through ``torch.compile``, which fuses the gather, products and softmax.
 """
 
 from __future__ import annotations
@@ -121,14 +122,14 @@ def _fused_projection(conv: TransformerConv) -> tuple[Tensor, Tensor]:
     bias = torch.cat([linear.bias if linear.bias is not None
                       else linear.weight.new_zeros(linear.weight.shape[0]) for linear in linears])
     width = conv.heads * conv.out_channels
-    weight[:width] *= scale  # a fresh tensor from cat: scaling it in place keeps autograd exact
+    weight[:width] *= scale  # a fresh tensor from cat (inference only)
     bias[:width] *= scale
     return weight, bias
 
 
 def _dense_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
                      edge_weight: Tensor | None, heads: int) -> Tensor:
-    """The layer on whole tensors (autograd, and the expression ``torch.compile`` fuses).
+    """The inference layer on whole tensors (GPU, autocast, and what ``torch.compile`` fuses).
 
     Args:
         projected: ``(N, 4 heads C)`` = ``[q / sqrt(C) | k | v | s]``.
@@ -198,6 +199,45 @@ def _chunked_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
     return out
 
 
+def _pulled_back_attention(conv: TransformerConv, x: Tensor, sources: Tensor,
+                           edges: Tensor | None) -> Tensor:
+    """The layer for autograd, in the algebraically equal form that gathers the raw ``x`` once::
+
+        alpha_ijh = softmax_j( (W_k,h^T q_ih) . x_j + (W_e,h^T q_ih) . a_ij )
+        out_ih    = W_v,h (sum_j alpha_ijh x_j) + b_v,h + W_e,h (sum_j alpha_ijh a_ij) + s_ih
+
+    (``q_ih . b_k,h`` is the same for every ``j`` and cancels.) Its backward is a few batched
+    GEMMs; the broadcast products of :func:`_dense_attention` were 3x slower to train on 2 CPU
+    cores (training step, 512 keypoints, batch 2: 8.6 s against 3.0 s; PyG 3.2 s).
+    """
+    heads, channels = conv.heads, conv.out_channels
+    num_nodes, dim = x.shape
+    k = sources.shape[1]
+    query = (conv.lin_query(x) * (1.0 / math.sqrt(channels))).view(num_nodes, heads, channels)
+    query_key = torch.einsum("nhc,hcd->nhd", query,
+                             conv.lin_key.weight.view(heads, channels, dim))
+    neighbours = x.index_select(0, sources.reshape(-1)).view(num_nodes, k, dim)
+    logits = torch.bmm(query_key, neighbours.transpose(1, 2))  # (N, heads, k)
+    edge_weight = None
+    if edges is not None:
+        edge_weight = conv.lin_edge.weight.view(heads, channels, -1)
+        query_edge = torch.einsum("nhc,hce->nhe", query, edge_weight)
+        logits = logits.baddbmm(query_edge, edges.transpose(1, 2))
+    alpha = torch.softmax(logits, dim=-1)
+    out = torch.einsum("nhd,hcd->nhc", torch.bmm(alpha, neighbours),
+                       conv.lin_value.weight.view(heads, channels, dim))
+    if conv.lin_value.bias is not None:
+        out = out + conv.lin_value.bias.view(heads, channels)
+    if edges is not None:
+        out = out + torch.einsum("nhe,hce->nhc", torch.bmm(alpha, edges), edge_weight)
+    out = out.reshape(num_nodes, heads * channels) + conv.lin_skip(x)
+    if conv.lin_key.bias is not None:
+        # b_k cancels in the softmax, so its gradient is exactly zero; keeping it in the graph
+        # gives it that zero instead of None, which DDP's reducer needs (no unused parameters).
+        out = out + 0.0 * conv.lin_key.bias.sum()
+    return out
+
+
 _compiled: dict[str, Callable[..., Tensor]] = {}
 
 
@@ -225,16 +265,17 @@ def transformer_conv(conv: TransformerConv, x: Tensor, table: NeighbourTable,
     Returns:
         ``(N, heads * C)``, as ``conv`` returns.
     """
-    weight, bias = _fused_projection(conv)
     edges = None if edge_attr is None else table.edge_table(edge_attr)  # (N, k, edge_dim)
+    if torch.is_grad_enabled():
+        return _pulled_back_attention(conv, x, table.sources, edges)
+    weight, bias = _fused_projection(conv)
     edge_weight = (None if edge_attr is None
                    else conv.lin_edge.weight.view(conv.heads, conv.out_channels, -1))
-    inference = not torch.is_grad_enabled()
-    if compiled and inference:
+    if compiled:
         return _compiled_attention()(torch.addmm(bias, x, weight.T), table.sources, edges,
                                      edge_weight, conv.heads)
     # The chunked path writes into out= buffers, which autocast's mixed dtypes would break.
-    if not inference or x.device.type != "cpu" or torch.is_autocast_enabled("cpu"):
+    if x.device.type != "cpu" or torch.is_autocast_enabled("cpu"):
         return _dense_attention(torch.addmm(bias, x, weight.T), table.sources, edges,
                                 edge_weight, conv.heads)
     workspace = Workspace() if workspace is None else workspace
