@@ -5,6 +5,7 @@ import torch
 from torch_geometric.nn import TransformerConv
 
 from dg_plugin.batching import collate_pairs
+from dg_plugin.models import sparse_attention
 from dg_plugin.models.dynamicglue import DynamicGlue
 from dg_plugin.models.sparse_attention import (Workspace, neighbour_table, supports,
                                                 transformer_conv)
@@ -74,6 +75,21 @@ def test_one_workspace_serves_layers_of_different_shapes_without_bias():
             out = transformer_conv(conv, x, neighbour_table(edge_index, num_nodes), edge_attr,
                                    chunk_size=7, workspace=workspace)
         torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
+
+
+def test_unchunked_inference_form_matches_pyg():
+    """The whole-graph inference form (CUDA, autocast and the compiled path use it)."""
+    torch.manual_seed(3)
+    conv = TransformerConv(DIM, DIM // HEADS, heads=HEADS, edge_dim=EDGE_DIM).eval()
+    edge_index = regular_graph(45, 5, seed=9)
+    x, edge_attr = torch.randn(45, DIM), torch.randn(edge_index.shape[1], EDGE_DIM)
+    table = neighbour_table(edge_index, 45)
+    with torch.no_grad():
+        weight, bias = sparse_attention._fused_projection(conv)
+        out = sparse_attention._dense_attention(
+            torch.addmm(bias, x, weight.T), table.sources, table.edge_table(edge_attr),
+            conv.lin_edge.weight.view(HEADS, DIM // HEADS, EDGE_DIM), HEADS)
+        torch.testing.assert_close(out, conv(x, edge_index, edge_attr), atol=1e-5, rtol=0)
 
 
 @pytest.mark.slow
