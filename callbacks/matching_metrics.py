@@ -35,7 +35,7 @@ class MatchingMetrics(pl.Callback):
     After testing, global rank 0 prints :func:`dg_plugin.metrics.format_table` and, when
     ``output_dir`` is set, writes atomically ``{output_dir}/metrics.json`` (the ``test/...`` metrics
     plus ``model`` and ``data``) and ``{output_dir}/test_pairs.csv`` (one row per test pair, in
-    loader order: its name and every value of :func:`dg_plugin.metrics.pair_statistics`, pose
+    loader order: its label file or name and every value of :func:`dg_plugin.metrics.pair_statistics`, pose
     errors in degrees with ``inf`` for a failed estimate), which the comparison plots read.
 
     Args:
@@ -165,8 +165,9 @@ class MatchingMetrics(pl.Callback):
 
 
 def pair_names(batch: Mapping[str, Any], num_pairs: int) -> list[str]:
-    """A readable name per pair of a batch: its ``name`` or label ``path``, else ``""``."""
-    for key in ("name", "path"):
+    """A name per pair of a batch: its label file ``path`` (unique across sequences), else its
+    ``name``, else ``""``."""
+    for key in ("path", "name"):
         values = batch.get(key)
         if isinstance(values, (list, tuple)) and len(values) == num_pairs:
             return [str(v) for v in values]
