@@ -159,6 +159,32 @@ def test_tum4seasons_labels_and_trains_fast_dev_run(four_seasons, tmp_path, capl
     assert temporal == [(2, 14), (3, 15)]
     assert [p["kind"] for p in index["pairs"]].count("stereo") == 1  # 0.25 share of 3 pairs
     assert index["summary"]["written"] == 3
+    # The labelled matches follow the scene: the plane's homography between the two frames
+    # (from result.txt's poses, read here independently) maps each keypoint onto its partner.
+    from dg_plugin.labels import load_pair_arrays
+
+    source = four_seasons / f"recording_{RECORDING}"
+    times = read_4seasons_times(source / "times.txt")
+    result = read_4seasons_result(source / "result.txt")
+    pose_index = match_timestamps(times.timestamps, result.timestamps, 0.002)
+    world = PlaneWorld(result.poses[pose_index[1]])
+
+    def homography(frame: int) -> np.ndarray:
+        T = result.poses[pose_index[3 * frame]]  # frame_step = 3
+        M = np.column_stack([T[:3, :3].T @ world.ex, T[:3, :3].T @ world.ey,
+                             T[:3, :3].T @ (world.origin - T[:3, 3])])
+        return FOUR_SEASONS_K @ M
+
+    for i, j in temporal:
+        pair = load_pair_arrays(labels[0].parent / f"temporal_{i:06d}_{j:06d}.npz")
+        matched = np.flatnonzero(pair["gt_matches0"] >= 0)
+        assert len(matched) > 20
+        H = homography(j) @ np.linalg.inv(homography(i))
+        x0 = np.column_stack([pair["keypoints0"][matched], np.ones(len(matched))])
+        x1 = x0 @ H.T
+        error = np.linalg.norm(x1[:, :2] / x1[:, 2:] -
+                               pair["keypoints1"][pair["gt_matches0"][matched]], axis=1)
+        assert np.median(error) < 1.5 and np.mean(error < 3.0) > 0.95
 
 
 # Folder layout --------------------------------------------------------------------------------
