@@ -334,7 +334,7 @@ def test_labels_agree_with_ray_cast_truth(scene, sift_1024, source):
 # Moving objects --------------------------------------------------------------------------------
 
 def test_chamfer_detects_only_the_moving_car(scene):
-    """Default test (co-visible 75th percentile, 0.25 m), measured here: with exact depth the
+    """Default test (co-visible 75th percentile, 0.3 m), measured here: with exact depth the
     parked car gives 0.04-0.05 m and the oncoming car (4-8 m displacement) 2.7-6.1 m on every
     pair; with SGBM the parked car gives 0.19 m on pair (2, 4) but 0.6-1.4 m on the pairs
     with frames 0 and 1, where it sits in or beside SGBM's dead left band (no valid disparity
@@ -353,13 +353,13 @@ def test_chamfer_detects_only_the_moving_car(scene):
         f0.instance, SGBM_TEST(f0, scene.K, scene.baseline), f0.T_world_cam, f1.instance,
         SGBM_TEST(f1, scene.K, scene.baseline), f1.T_world_cam, scene.K, config)
     np.testing.assert_array_equal(result.moving, [False, True])
-    assert result.chamfer[0] < 0.25 < 2.0 < result.chamfer[1]
+    assert result.chamfer[0] < config.threshold < 2.0 < result.chamfer[1]
 
 
 def test_paper_mean_chamfer_is_diluted_by_partial_views(scene):
     """The paper's statistic (mean over all points, no co-visibility) gives the parked car
     0.11-0.37 m with exact depth (faces seen in one frame only); the co-visible 75th
-    percentile gives it under 0.1 m, so the default 0.25 m threshold is safe."""
+    percentile gives it under 0.1 m, well below the default 0.3 m threshold."""
     paper = labels.MovingConfig(threshold=5.0, percentile=None, covisible=False, max_depth=None)
     f0, f1 = scene.frame(0), scene.frame(4)
     mean = labels.detect_moving_instances(f0.instance, f0.depth, f0.T_world_cam, f1.instance,

@@ -1,7 +1,8 @@
 # Rendered stereo street sequences (dg_plugin.sim) with pseudo-labels (dg_plugin.labels).
 # The first run renders, extracts features and labels into paths.cache_dir: this default
-# (8 sequences x 20 frames at 640x320, 448 pairs: 280 train / 56 val / 112 test) took 135 s on
-# 2 shared CPU cores (render 59 s, pair selection 18 s, labels 58 s); later runs reuse the cache.
+# (8 sequences x 20 frames at 640x320, 448 pairs: 280 train / 56 val / 112 test) took ~320 s
+# on 2 heavily shared CPU cores (render + pair selection 177 s, labels 142 s; docs/street.md);
+# later runs reuse the cache.
 # The default data of train.py / `make train`. Features follow the `features` group: SIFT (the
 # default) gives 128-d descriptors; the models' input_dim reads `descriptor_dim` below.
 # `python make_labels.py data=street` also writes a label-quality report (GT vs SGBM depth).

@@ -1,13 +1,11 @@
 # @package _global_
-# A serious comparison on rendered street sequences. SIFT descriptors are 128-d, so learned
-# matchers need `model.matcher_conf.input_dim=128` (baselines such as mnn take no input_dim):
-#   python train.py experiment=street_benchmark model.matcher_conf.input_dim=128
+# A serious comparison on rendered street sequences (models' input_dim follows the features):
+#   python train.py experiment=street_benchmark
 #   python train.py experiment=street_benchmark model=mnn
-# Expected runtime on 2 CPU cores (extrapolated from the measured default, not timed end to
-# end): data generation once ~15 min (24 sequences x 40 frames at 640x320, ~0.4 s rendering per
-# stereo frame; ~2900 pairs at ~0.2 s each over 2 label workers; ~3 GB of labels in
-# paths.cache_dir, reused by later runs), then ~40-60 min of DynamicGlue training (5 epochs of
-# ~240 steps at 1024 keypoints); mnn only tests, a few minutes.
+# Expected runtime on 2 CPU cores: an estimate from parts measured on the default data, not
+# timed end to end (docs/street.md): data generation once ~1 h (960 stereo frames, ~2900
+# pairs at 1024 keypoints; ~3 GB of labels in paths.cache_dir, reused by later runs), then
+# ~40-60 min per DynamicGlue epoch (~240 steps), ~4-5 h for 5 epochs; mnn only tests (minutes).
 defaults:
   - override /data: street
   - override /features: sift
@@ -28,4 +26,4 @@ data:
   label_workers: 2            # label in two processes
 
 trainer:
-  max_epochs: 5               # ~10 min per epoch on 2 CPU cores
+  max_epochs: 5               # ~40-60 min per epoch on 2 CPU cores (estimate)

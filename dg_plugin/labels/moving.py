@@ -38,8 +38,9 @@ from dg_plugin.labels.projection import lift, project, sample_map, transform_poi
 class MovingConfig:
     """Attributes:
         threshold: distance (metres) above which an instance moved (paper: 5 m for pairs
-            seconds apart). 0.25 m is the sweep's balance point on the default street data
-            with SGBM depth (``docs/street.md``).
+            seconds apart). 0.3 m: on the default street data the sweep of ``python
+            make_labels.py data=street`` gives precision / recall 0.946 / 0.927 with SGBM depth
+            and 1.000 / 0.922 with exact depth there (``docs/street.md``).
         percentile: per-direction statistic of the nearest-neighbour distances: a percentile
             (50 = median) or None for the mean (the paper's Chamfer distance).
         covisible: use only points that the static hypothesis puts in view of the other frame.
@@ -52,7 +53,7 @@ class MovingConfig:
         occlusion_tolerance: relative depth margin of the co-visibility test.
     """
 
-    threshold: float = 0.25
+    threshold: float = 0.3
     percentile: float | None = 75.0
     covisible: bool = True
     max_depth: float | None = 20.0
