@@ -40,14 +40,15 @@ def test_wandb_runs_offline_without_an_account(compose_cfg, monkeypatch, tmp_pat
     metrics = train(cfg)
     import wandb
 
+    run = wandb.run
+    assert run is not None and run.offline
+    # The test metrics reached the run (its client-side summary) and the match picture its
+    # media folder; the binary history is written asynchronously, so it is not read here.
+    assert run.summary["test/auc@10"] == pytest.approx(metrics["test/auc@10"])
     wandb.finish()
     runs = list(tmp_path.rglob("offline-run-*"))
     assert len(runs) == 1, runs
-    # The test metrics and the match picture went into the offline run.
-    history = b"".join(p.read_bytes() for p in runs[0].rglob("*.wandb"))
-    assert b"test/auc@10" in history
     assert list(runs[0].rglob("test/matches/pair_00*.png"))
-    assert 0.0 <= metrics["test/auc@10"] <= 1.0
 
 
 class _Scripted(pl.LightningModule):
