@@ -591,7 +591,9 @@ def _write_plot_cv2(path: Path, series: dict[str, list[tuple[int, float]]]) -> N
     cv2.putText(image, "keypoints per image (log2)", (left + 200, height - 15), font, 0.55,
                 (0, 0, 0), 1)
     colours = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-               (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+               (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+               (0, 0, 0), (174, 199, 232), (255, 187, 120), (152, 223, 138), (255, 152, 150),
+               (197, 176, 213), (196, 156, 148), (219, 219, 141)]
     for index, (label, points) in enumerate(series.items()):
         colour = colours[index % len(colours)][::-1]  # RGB -> BGR
         pixels = [to_pixel(x, y) for x, y in points]
