@@ -37,8 +37,8 @@ from datamodules.base import PairDataModule
 from dg_plugin.depth import make_depth_source
 from dg_plugin.features import extract, to_gray_uint8
 from dg_plugin.io import write_atomic
-from dg_plugin.labels import LabelConfig, Pair, load_pair, make_pair_labels, save_npz_atomic, \
-    stereo_pairs, temporal_pairs
+from dg_plugin.labels import LabelConfig, MovingConfig, Pair, load_pair, make_pair_labels, \
+    save_npz_atomic, stereo_pairs, temporal_pairs
 from dg_plugin.sim import StreetConfig, load_sequence, render_sequence, save_sequence
 
 log = logging.getLogger(__name__)
@@ -249,6 +249,9 @@ class StreetDataModule(PairDataModule):
         pin_memory: passed to the DataLoaders.
         descriptor_dim: the descriptor size of the features (conf: ``${features.descriptor_dim}``,
             which the models' ``input_dim`` reads); extraction fails when it differs.
+        moving: fields of :class:`~dg_plugin.labels.MovingConfig` (the Chamfer test), e.g.
+            ``{threshold: 5.0, percentile: null, covisible: false, max_depth: null}`` for the
+            paper's test; unset fields keep their defaults.
     """
 
     def __init__(self, cache_dir: str, features: Mapping[str, Any] | None = None,
@@ -261,7 +264,8 @@ class StreetDataModule(PairDataModule):
                  depth: str = "sgbm", match_px: float = 3.0, unmatchable_px: float = 50.0,
                  interpolation: str = "nearest", label_workers: int = 0, batch_size: int = 8,
                  num_workers: int = 0, pin_memory: bool = False,
-                 descriptor_dim: int | None = None) -> None:
+                 descriptor_dim: int | None = None,
+                 moving: Mapping[str, Any] | None = None) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)
         if not 0.0 <= stereo_fraction <= 1.0:
@@ -281,7 +285,8 @@ class StreetDataModule(PairDataModule):
             features["descriptor_dim"] = descriptor_dim
         self.features_fn = CachedFeatures(features, self.cache_root / "features")
         self.label_config = LabelConfig(match_px=match_px, unmatchable_px=unmatchable_px,
-                                        interpolation=interpolation)
+                                        interpolation=interpolation,
+                                        moving=MovingConfig(**dict(moving or {})))
         self.depth_source = make_depth_source(depth)
         self.scene = dict(scene or {})
         self._labelled: dict[str, list[SequenceLabels]] | None = None

@@ -27,6 +27,11 @@ depth: sgbm                     # depth of the training labels: sgbm | gt (rende
 match_px: 3.0                   # a projection this close to a keypoint makes a match, pixels
 unmatchable_px: 50.0            # no keypoint this close to the projection: non-matchable, pixels
 interpolation: nearest          # depth lookup at keypoints: nearest | bilinear
+moving:                         # the Chamfer test of moving instances (dg_plugin.labels.MovingConfig)
+  threshold: 0.3                # metres (paper: 5 for pairs seconds apart; sweep in docs/street.md)
+  percentile: 75.0              # statistic of the nearest-neighbour distances; null = mean (paper)
+  covisible: true               # only points the static hypothesis puts in view of the other frame
+  max_depth: 20.0               # undecided beyond this median depth, metres; null = any range
 label_workers: 0                # processes for labelling (0 = in the main process)
 batch_size: 8                   # pairs per batch
 num_workers: 0                  # DataLoader worker processes
