@@ -43,9 +43,16 @@ def street():
     return FrameList(seq, [seq.frame(i) for i in range(NUM_FRAMES)])
 
 
+_FEATURES: dict[bytes, dict] = {}
+
+
 def sift(image):
-    out = extract(image, "sift", max_keypoints=512)
-    return {key: out[key].numpy() for key in ("keypoints", "descriptors")}
+    """512 SIFT features, remembered per image: the tests run the VO on the same frames."""
+    key = image.tobytes()
+    if key not in _FEATURES:
+        out = extract(image, "sift", max_keypoints=512)
+        _FEATURES[key] = {name: out[name].numpy() for name in ("keypoints", "descriptors")}
+    return _FEATURES[key]
 
 
 def ground_truth(seq):
