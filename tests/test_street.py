@@ -211,3 +211,15 @@ def test_descriptor_dim_that_the_extractor_does_not_give_is_refused(tmp_path):
     with pytest.raises(ValueError, match="descriptor_dim 128 differs"):
         StreetDataModule(cache_dir=str(tmp_path), **{**TINY, "features": {
             **TINY["features"], "descriptor_dim": 256}}, descriptor_dim=128)
+
+
+def test_moving_config_reaches_the_labels_and_their_cache_key(tmp_path):
+    default = StreetDataModule(cache_dir=str(tmp_path), **TINY)
+    paper = StreetDataModule(cache_dir=str(tmp_path), **TINY, moving={
+        "threshold": 5.0, "percentile": None, "covisible": False, "max_depth": None})
+    assert paper.label_config.moving.threshold == 5.0
+    assert paper.label_config.moving.percentile is None
+    assert default.label_config.moving.threshold == 0.3
+    assert default._folders("train", 0)[2] != paper._folders("train", 0)[2]
+    with pytest.raises(TypeError, match="trheshold"):
+        StreetDataModule(cache_dir=str(tmp_path), **TINY, moving={"trheshold": 1.0})
