@@ -48,8 +48,28 @@ def topk_indices(values: Tensor, k: int, dim: int = 1, largest: bool = True) -> 
     if bool(tied.any()):
         rows = torch.nonzero(tied).squeeze(1)
         indices = indices.clone()
-        indices[rows] = values[rows].argsort(dim=1, descending=largest, stable=True)[:, :k]
+        indices[rows] = _lowest_index_topk(values[rows], top.values[rows, k - 1:k], k, largest)
     return indices
+
+
+def _lowest_index_topk(values: Tensor, kth: Tensor, k: int, largest: bool) -> Tensor:
+    """The first ``k`` of ``values.argsort(dim=1, descending=largest, stable=True)`` for rows
+    whose k-th best value is ``kth (R, 1)``, without sorting whole rows.
+
+    Every value better than ``kth`` is kept, then the lowest-index values equal to it up to
+    ``k``; the ``k`` kept are ordered by value, ties by index (as the stable sort orders them).
+    Sorting the rows of 4096 distances was 8 % of DynamicGlue's forward on SIFT at 4096
+    keypoints, where repeated locations make many rows tie.
+    """
+    if bool(torch.isnan(values).any()):  # NaN order is the sort's business
+        return values.argsort(dim=1, descending=largest, stable=True)[:, :k]
+    better = values > kth if largest else values < kth
+    equal = values == kth
+    needed = k - better.sum(dim=1, keepdim=True)
+    keep = better | (equal & (equal.cumsum(dim=1) <= needed))
+    kept = torch.nonzero(keep)[:, 1].view(values.shape[0], k)  # row-major: by index per row
+    order = values.gather(1, kept).argsort(dim=1, descending=largest, stable=True)
+    return kept.gather(1, order)
 
 
 def self_knn_edges(keypoints: Tensor, ptr: Tensor, k: int) -> Tensor:

@@ -6,6 +6,7 @@ finite outputs with consistent shapes. Metrics have their own properties in test
 
 from __future__ import annotations
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -143,3 +144,25 @@ def test_dynamicglue_on_random_batches_gives_finite_outputs_and_loss(sample):
     assert all(torch.isfinite(a).all() for a in pred["log_assignment"])
     loss, _ = model.loss(pred, batch)
     assert torch.isfinite(loss)
+
+
+@pytest.mark.parametrize("largest", [True, False])
+def test_topk_indices_equals_a_stable_sort_on_tied_rows(largest):
+    """Rows tied at the k-th place get exactly the first k of a stable sort (lower index first);
+    the others the same values as the stable sort."""
+    from dg_plugin.graph import topk_indices
+
+    generator = torch.Generator().manual_seed(5)
+    for _ in range(50):
+        n, m = torch.randint(2, 40, (2,), generator=generator).tolist()
+        k = int(torch.randint(1, m, (1,), generator=generator))
+        values = torch.randint(0, 4, (n, m), generator=generator).float()
+        got = topk_indices(values, k, largest=largest)
+        expected = values.argsort(dim=1, descending=largest, stable=True)[:, :k]
+        kth = values.gather(1, expected[:, k - 1:k])
+        following = values.gather(1, values.argsort(dim=1, descending=largest,
+                                                    stable=True)[:, k:k + 1])
+        tied = (kth == following).squeeze(1)
+        assert torch.equal(got[tied], expected[tied])
+        torch.testing.assert_close(values.gather(1, got).sort(1).values,
+                                   values.gather(1, expected).sort(1).values)
