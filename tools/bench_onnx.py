@@ -12,8 +12,9 @@ returns matches to compare. Each pair has uniformly random keypoints in a
 1280x640 image and random unit descriptors, image 1 a noisy copy of image 0's. PyTorch runs
 :func:`dg_plugin.load_matcher` (``fast_path="auto"``, the dense fast path) under
 ``torch.no_grad``; onnxruntime runs the graph of ``python -m dg_plugin.export --onnx``. Both get
-``--threads`` threads. Prints the median and min of ``--repeats`` timed calls after one warm-up,
-the ratio, and whether the matches agree.
+``--threads`` threads. Also timed: the exported module (:class:`dg_plugin.onnx.DynamicGlueOnnx`)
+run eagerly in PyTorch ("eager"). Prints the median and min of ``--repeats`` timed calls after
+one warm-up, the onnxruntime / PyTorch ratio, and whether the matches agree.
 
 ``--street`` instead compares the two on SIFT features of rendered street frames
 (:mod:`dg_plugin.sim`, 800x400, moving cars) for pairs of different keypoint counts, with
@@ -37,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import dg_plugin  # noqa: E402
-from dg_plugin.onnx import OnnxMatcher  # noqa: E402
+from dg_plugin.onnx import INPUT_NAMES, DynamicGlueOnnx, OnnxMatcher  # noqa: E402
 
 DEFAULT_CONF = {"descriptor_dim": 256, "input_dim": 128, "n_layers": 9, "num_heads": 4,
                 "k_self": 10, "k_cross": 10, "filter_threshold": 0.0}
@@ -133,10 +134,16 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             torch_out, onnx_out = matcher(pair), onnx_matcher(pair)
             torch_times = timed(lambda: matcher(pair), args.repeats)
             onnx_times = timed(lambda: onnx_matcher(pair), args.repeats)
+            # The exported module itself, run eagerly: PyTorch on the same operators.
+            module, graph_inputs = DynamicGlueOnnx(matcher.matcher), onnx_matcher.inputs(pair)
+            graph_inputs = [torch.from_numpy(graph_inputs[name]) for name in INPUT_NAMES]
+            with torch.no_grad():
+                eager_times = timed(lambda: module(*graph_inputs), args.repeats)
             row = {
                 "keypoints": num_keypoints,
                 "torch_median_ms": 1e3 * statistics.median(torch_times),
                 "torch_min_ms": 1e3 * min(torch_times),
+                "eager_export_module_median_ms": 1e3 * statistics.median(eager_times),
                 "onnx_median_ms": 1e3 * statistics.median(onnx_times),
                 "onnx_min_ms": 1e3 * min(onnx_times),
                 "same_matches": bool(torch.equal(torch_out["matches0"], onnx_out["matches0"])),
@@ -146,10 +153,11 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             }
             row["onnx_over_torch"] = row["onnx_median_ms"] / row["torch_median_ms"]
             rows.append(row)
-    print(f"{'keypoints':>9} {'torch ms':>10} {'onnxrt ms':>10} {'ratio':>6} "
+    print(f"{'keypoints':>9} {'torch ms':>10} {'eager ms':>10} {'onnxrt ms':>10} {'ratio':>6} "
           f"{'same matches':>12} {'max |dscore|':>12}")
     for row in rows:
         print(f"{row['keypoints']:>9} {row['torch_median_ms']:>10.1f} "
+              f"{row['eager_export_module_median_ms']:>10.1f} "
               f"{row['onnx_median_ms']:>10.1f} {row['onnx_over_torch']:>6.2f} "
               f"{str(row['same_matches']):>12} {row['max_score_difference']:>12.2e}")
     print(json.dumps(rows))
