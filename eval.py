@@ -18,7 +18,8 @@ import hydra
 import lightning as L
 from omegaconf import DictConfig, OmegaConf
 
-from train import apply_model_overrides, instantiate_group, model_choice, register_resolvers
+from train import (apply_model_overrides, instantiate_group, make_trainer, model_choice,
+                   register_resolvers)
 
 log = logging.getLogger(__name__)
 
@@ -152,8 +153,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data, _convert_="all")
     callbacks = instantiate_group(cfg.get("callbacks"))
     loggers = instantiate_group(cfg.get("logger"))
-    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks,
-                                                 logger=loggers or False)
+    trainer = make_trainer(cfg, callbacks, loggers)
     for logger in loggers:
         logger.log_hyperparams({**OmegaConf.to_container(cfg, resolve=True),
                                 "checkpoint": str(checkpoint) if checkpoint else None})

@@ -34,6 +34,16 @@ def instantiate_group(cfg: DictConfig | None) -> list[Any]:
             if isinstance(entry, DictConfig) and "_target_" in entry]
 
 
+def make_trainer(cfg: DictConfig, callbacks: list[Any], loggers: list[Any]) -> L.Trainer:
+    """The configured Trainer; ``trainer.enable_progress_bar=false`` drops the progress-bar
+    callbacks of the callbacks group (Lightning refuses both together)."""
+    from lightning.pytorch.callbacks import ProgressBar
+
+    if cfg.trainer.get("enable_progress_bar", True) is False:
+        callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
+    return hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+
+
 def model_choice(cfg: DictConfig) -> str:
     """The ``model=`` choice of this run (Hydra's runtime choice), else the matcher's name."""
     from hydra.core.hydra_config import HydraConfig
@@ -104,8 +114,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     model: L.LightningModule = hydra.utils.instantiate(cfg.model, _convert_="all")
     callbacks = instantiate_group(cfg.get("callbacks"))
     loggers = instantiate_group(cfg.get("logger"))
-    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks,
-                                                 logger=loggers or False)
+    trainer = make_trainer(cfg, callbacks, loggers)
     for logger in loggers:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
 

@@ -121,3 +121,12 @@ def test_early_stopping_is_available_through_config(compose_cfg):
                                  patience=1)
     trainer = _fit(module, [es], epochs=6)
     assert trainer.current_epoch == 2  # epoch 1 worse than 0: stop after patience 1
+
+
+def test_disabling_the_progress_bar_drops_the_rich_callback(compose_cfg):
+    from train import make_trainer
+
+    cfg = compose_cfg(["+trainer.enable_progress_bar=false"])
+    trainer = make_trainer(cfg, instantiate_group(cfg.callbacks), [])
+    assert not any(isinstance(c, RichProgressBar) for c in trainer.callbacks)
+    assert any(isinstance(c, MatchingCheckpoint) for c in trainer.callbacks)
