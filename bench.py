@@ -38,7 +38,8 @@ Outputs in ``--out``: ``bench.csv`` (``model, variant, device, threads, num_keyp
 p10_ms, p90_ms, peak_mem_mb, allocator``), ``train.csv`` (the same columns), ``bench.md``
 (tables; the ratio column is kornia LightGlue full depth's median over the row's median at the
 same N, device and allocator: > 1 is faster), ``bench.png`` (log-log time against keypoints).
-Defaults skip SuperGlue at 4096 keypoints (``--skip``).
+Defaults skip SuperGlue, our LightGlue and kornia's adaptive LightGlue at 4096 keypoints
+(``--skip``) so that ``make bench`` fits in about 10 minutes on 2 idle cores.
 """
 
 from __future__ import annotations
@@ -82,6 +83,9 @@ VARIANTS = {"dynamicglue": ("fast", "compiled", "pyg"), "lightglue": ("full",),
             "kornia_lightglue": ("full", "adaptive"), "superglue": ("default",),
             "mnn": ("default",)}
 TRAIN_MATCHERS = (("dynamicglue", "fast"), ("dynamicglue", "pyg"), ("lightglue", "full"))
+# The slowest entries at 4096 (SuperGlue about a minute per call on 2 cores); kornia's LightGlue at
+# full depth, the reference of the ratio column, stays.
+DEFAULT_SKIP = ("superglue:default@4096", "lightglue:full@4096", "kornia_lightglue:adaptive@4096")
 # The tuned-allocator rerun times these by default (the whole zoo twice would not fit 10 min).
 TUNED_MATCHERS = ("dynamicglue", "kornia_lightglue")
 COLUMNS = ("model", "variant", "device", "threads", "num_keypoints", "median_ms", "p10_ms",
@@ -635,14 +639,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", type=int, nargs="*", default=[512, 1024, 2048, 4096],
                         help="keypoints per image (N = M); none: only the training table")
-    parser.add_argument("--repeats", type=int, default=5, help="timed calls per matcher")
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls per matcher")
     parser.add_argument("--warmup", type=int, default=1, help="untimed calls per matcher")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     parser.add_argument("--matchers", nargs="+", default=list(MATCHERS), choices=MATCHERS)
-    parser.add_argument("--skip", nargs="*", default=["superglue:default@4096"],
+    parser.add_argument("--skip", nargs="*", default=list(DEFAULT_SKIP),
                         help="model:variant entries to leave out at every size, or "
-                             "model:variant@N at one size (default: SuperGlue at 4096, about "
-                             "a minute per call on 2 cores)")
+                             "model:variant@N at one size (default: SuperGlue, our LightGlue "
+                             "and kornia's adaptive LightGlue at 4096, to fit 10 minutes)")
     parser.add_argument("--inputs", choices=("street", "random"), default="street",
                         help="street: SIFT (128-D RootSIFT) of rendered street frames, every "
                              "learned matcher with a 128 -> 256 input projection; random: "
