@@ -17,7 +17,8 @@ from lightning.fabric.utilities.data import _set_sampler_epoch
 from datamodules.points import EpochSeededSampler, PointsDataModule
 from tests.conftest import ROOT, SMALL_DATA, SMALL_DG
 
-BASE = ["model=dynamicglue", *SMALL_DG, *SMALL_DATA, "test=false", "trainer.deterministic=true",
+BASE = ["data=points", "model=dynamicglue", *SMALL_DG, *SMALL_DATA, "test=false",
+        "trainer.deterministic=true",
         "+trainer.enable_progress_bar=false"]
 
 
