@@ -97,8 +97,11 @@ def _explicit_matcher_conf(cfg: DictConfig) -> dict[str, Any]:
     return {key: conf[key] for key in sorted(keys) if key in conf}
 
 
-def load_module(cfg: DictConfig, checkpoint: Path | None) -> L.LightningModule:
+def load_module(cfg: DictConfig, ckpt_path: str | Path | None) -> L.LightningModule:
     """The MatcherModule to test: from ``cfg.model``, or built from the checkpoint's config.
+
+    ``ckpt_path`` is resolved with :func:`resolve_checkpoint` for a learned matcher only; a
+    baseline ignores it (so one ``ckpt_path`` can serve a sweep over baselines and learned models).
 
     A checkpoint is read through :func:`dg_plugin.api.load_matcher` (``weights_only=True``;
     unsafe pickles and mismatched architectures are refused with the offending keys). Its
@@ -114,16 +117,17 @@ def load_module(cfg: DictConfig, checkpoint: Path | None) -> L.LightningModule:
     name = model_choice(cfg)
     module = hydra.utils.instantiate(cfg.model, _convert_="all")
     trainable = bool(getattr(module, "trainable", True))
+    if not trainable:
+        if ckpt_path is not None:
+            log.warning("model=%s has no weights; ignoring ckpt_path %s", name, ckpt_path)
+        return module
+    checkpoint = resolve_checkpoint(ckpt_path, name)
     if checkpoint is None:
         if trainable:
             raise ValueError(
                 f"model={name} is a learned matcher and eval.py got no weights for it: pass "
                 f"ckpt_path=<.ckpt | training run folder | training multirun folder> or "
                 f"ckpts.{name}=<checkpoint>; baselines such as model=mnn need none")
-        return module
-    if not trainable:
-        log.warning("model=%s has no weights; ignoring ckpt_path %s", name, checkpoint)
-        return module
     overrides = _explicit_matcher_conf(cfg)
     loaded = load_matcher(checkpoint, **overrides)
     expected = cfg.model.get("matcher")
@@ -132,6 +136,7 @@ def load_module(cfg: DictConfig, checkpoint: Path | None) -> L.LightningModule:
                          f"model={name} builds {expected!r}")
     module = MatcherModule(matcher=loaded.name, matcher_conf=loaded.conf)
     module.matcher.load_state_dict(loaded.matcher.state_dict(), strict=True)
+    module.checkpoint_path = str(checkpoint)
     log.info("Loaded %s weights from %s (matcher_conf %s)", loaded.name, checkpoint, loaded.conf)
     return module
 
@@ -146,9 +151,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     if cfg.get("seed") is not None:
         L.seed_everything(cfg.seed, workers=True)
     cfg = apply_model_overrides(cfg)
-    name = model_choice(cfg)
-    checkpoint = resolve_checkpoint(cfg.get("ckpt_path"), name)
-    module = load_module(cfg, checkpoint)
+    module = load_module(cfg, cfg.get("ckpt_path"))
     log.info("Instantiating datamodule <%s>", cfg.data._target_)
     datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data, _convert_="all")
     callbacks = instantiate_group(cfg.get("callbacks"))
@@ -156,7 +159,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     trainer = make_trainer(cfg, callbacks, loggers)
     for logger in loggers:
         logger.log_hyperparams({**OmegaConf.to_container(cfg, resolve=True),
-                                "checkpoint": str(checkpoint) if checkpoint else None})
+                                "checkpoint": getattr(module, "checkpoint_path", None)})
     trainer.test(model=module, datamodule=datamodule)
     return {k: float(v) for k, v in trainer.callback_metrics.items()}
 

@@ -164,3 +164,11 @@ def test_multirun_writes_the_comparison_of_its_jobs(tmp_path):
     assert "| mnn |" in table and "| mnn_ratio |" in table
     assert (sweep / "pose_error_curves.png").stat().st_size > 0
     assert (sweep / "moving_bars.png").stat().st_size > 0
+
+
+def test_a_baseline_ignores_a_checkpoint_folder_made_for_the_learned_models(tmp_path):
+    sweep = tmp_path / "train_sweep"
+    _touch(sweep / "0_lightglue" / "checkpoints" / "last.ckpt")  # no job of mnn in it
+    cfg = compose_eval(["model=mnn", f"ckpt_path={sweep}"] + EVAL_DATA, tmp_path)
+    module = load_module(cfg, cfg.ckpt_path)
+    assert module.hparams.matcher == "mnn"
