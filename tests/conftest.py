@@ -13,6 +13,22 @@ from omegaconf import DictConfig, open_dict
 ROOT = Path(__file__).resolve().parents[1]
 CONF_DIR = ROOT / "conf"
 
+
+def shared_fixture(name: str) -> Path:
+    """``shared/fixtures/<name>`` beside the checkout (or under ``$DG_SHARED_DIR``).
+
+    The shared fixtures (real 4Seasons metadata) live outside the repository; a clone in
+    another folder finds them through ``DG_SHARED_DIR`` or the standard workspace location.
+    """
+    import os
+
+    candidates = [Path(os.environ["DG_SHARED_DIR"])] if os.environ.get("DG_SHARED_DIR") else []
+    candidates += [ROOT.parent / "shared", Path("/work/shared")]
+    for base in candidates:
+        if (base / "fixtures" / name).is_dir():
+            return base / "fixtures" / name
+    return candidates[0] / "fixtures" / name
+
 # Small enough for 2 CPU cores, big enough to exercise batching and every layer type.
 SMALL_DATA = ["data.num_train=16", "data.num_val=8", "data.num_test=8", "data.batch_size=4",
               "data.num_points=60"]

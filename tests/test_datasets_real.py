@@ -19,7 +19,9 @@ import pytest
 
 from dg_plugin.io.poses import match_timestamps, read_4seasons_result, read_4seasons_times
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "4seasons"
+from tests.conftest import shared_fixture  # noqa: E402
+
+FIXTURE = shared_fixture("4seasons")
 RECORDING = "2020-10-07_14-47-51"
 pytestmark = pytest.mark.skipif(not FIXTURE.is_dir(), reason="4Seasons fixture missing")
 

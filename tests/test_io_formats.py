@@ -20,7 +20,9 @@ from dg_plugin.io.poses import match_timestamps, pose_matrix, read_4seasons_keyf
     read_4seasons_result, read_4seasons_times, read_gnss_poses, read_okvis_csv, \
     read_okvis_g2o_observations, read_tum, write_4seasons_result, write_okvis_csv, write_tum
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "4seasons"
+from tests.conftest import shared_fixture  # noqa: E402
+
+FIXTURE = shared_fixture("4seasons")
 RECORDING = FIXTURE / "recording_2020-10-07_14-47-51"
 CALIBRATION = FIXTURE / "calibration"
 
