@@ -1,8 +1,8 @@
 # Rendered stereo street sequences (dg_plugin.sim) with pseudo-labels (dg_plugin.labels).
 # The first run renders, extracts features and labels into paths.cache_dir: this default
-# (8 sequences x 20 frames at 640x320, 448 pairs: 280 train / 56 val / 112 test) took ~320 s
-# on 2 heavily shared CPU cores (render + pair selection 177 s, labels 142 s; docs/street.md);
-# later runs reuse the cache.
+# (23 sequences x 20 frames at 640x320, 1288 pairs: 1120 train / 56 val / 112 test) took 190 s
+# on 2 idle CPU cores; later runs reuse the cache. The whole `make train` (data, 3 epochs of
+# 140 steps, test) took 10 min there (README "Results").
 # The default data of train.py / `make train`. Features follow the `features` group: SIFT (the
 # default) gives 128-d descriptors; the models' input_dim reads `descriptor_dim` below.
 # `python make_labels.py data=street` also writes a label-quality report (GT vs SGBM depth).
@@ -10,7 +10,7 @@ _target_: datamodules.street.StreetDataModule
 cache_dir: ${paths.cache_dir}   # rendered sequences, features and labels are cached here
 features: ${features}           # the extractor config (conf/features/<name>.yaml)
 descriptor_dim: ${features.descriptor_dim}  # descriptor size; the models' input_dim follows it
-num_train_sequences: 5          # training sequences (scene seeds seed + i)
+num_train_sequences: 20         # training sequences (scene seeds seed + i)
 num_val_sequences: 1            # validation sequences (seeds seed + 100000 + i)
 num_test_sequences: 2           # test sequences (seeds seed + 200000 + i)
 num_frames: 20                  # frames per sequence

@@ -23,6 +23,9 @@ hydra:
     params:
       model: lightglue,dynamicglue   # the swept matchers
 
+data:
+  num_train_sequences: 5           # the size the measured tables in docs/zoo.md used
+
 trainer:
   max_epochs: 3                      # 3 x 35 steps of 8 pairs
 
