@@ -14,7 +14,7 @@ import pytest
 from tests.conftest import ROOT, SMALL_DATA, SMALL_DG
 
 # 8 test pairs over 2 ranks: 4 each, so the DistributedSampler pads nothing.
-BASE = ["model=dynamicglue", *SMALL_DG, *SMALL_DATA, "model.optimizer.lr=3e-3",
+BASE = ["model=dynamicglue", "data=points", *SMALL_DG, *SMALL_DATA, "model.optimizer.lr=3e-3",
         "model.matcher_conf.filter_threshold=0.0",  # mutual maxima: non-trivial metrics
         "trainer.log_every_n_steps=1", "+trainer.enable_progress_bar=false"]
 
@@ -55,7 +55,9 @@ def test_ddp_two_cpu_processes_train_and_gather_test_metrics(tmp_path):
     single_metrics = json.loads((single_dir / "metrics.json").read_text())
     assert set(single_metrics) == set(ddp_metrics)
     for key, value in single_metrics.items():
-        if isinstance(value, float):
+        if key.endswith("ms_per_pair"):  # a wall-clock timing, not a metric of the matches
+            assert ddp_metrics[key] > 0, key
+        elif isinstance(value, float):
             assert ddp_metrics[key] == pytest.approx(value, rel=1e-5, abs=1e-6), key
         else:
             assert ddp_metrics[key] == value, key
