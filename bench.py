@@ -51,7 +51,6 @@ import csv
 import datetime
 import math
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -241,22 +240,6 @@ def to_device(data: Any, device: str) -> Any:
 
 # Matchers -----------------------------------------------------------------------------------
 
-@contextlib.contextmanager
-def _no_network():
-    """kornia's LightGlue(features=None) must not download anything."""
-    import kornia.core.download
-
-    def refuse(*args: Any, **kwargs: Any) -> None:
-        raise RuntimeError("bench.py: kornia LightGlue tried to reach the network")
-
-    connect, load = socket.socket.connect, kornia.core.download.load_state_dict_from_url
-    socket.socket.connect, kornia.core.download.load_state_dict_from_url = refuse, refuse
-    try:
-        yield
-    finally:
-        socket.socket.connect, kornia.core.download.load_state_dict_from_url = connect, load
-
-
 def build_matcher(model: str, variant: str, input_dim: int = DESCRIPTOR_DIM
                   ) -> tuple[torch.nn.Module, Callable[[dict], Any]]:
     """The matcher at its published default size (``d = 256``) and a function ``pair -> output``.
@@ -278,8 +261,8 @@ def build_matcher(model: str, variant: str, input_dim: int = DESCRIPTOR_DIM
         from kornia.feature import LightGlue as KorniaLightGlue
         adaptive = {"full": dict(depth_confidence=-1.0, width_confidence=-1.0),
                     "adaptive": {}}[variant]
-        with _no_network():
-            matcher = KorniaLightGlue(features=None, input_dim=input_dim, **adaptive)
+        # features=None builds random weights and downloads nothing (tests/test_lightglue.py).
+        matcher = KorniaLightGlue(features=None, input_dim=input_dim, **adaptive)
 
         def run(pair: dict[str, Any]) -> Any:
             return matcher({f"image{side}": {

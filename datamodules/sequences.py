@@ -41,7 +41,7 @@ import numpy as np
 
 from datamodules.base import PairDataModule
 from datamodules.street import CachedFeatures, DEFAULT_FEATURES, SequenceLabels, StreetPairs, \
-    config_key
+    config_key, label_paths
 from dg_plugin.depth import load_depth_file, make_depth_source, sanitize_depth
 from dg_plugin.io import write_atomic
 from dg_plugin.labels import LabelConfig, Pair, make_pair_labels, stereo_pairs, temporal_pairs
@@ -495,15 +495,11 @@ class SequenceDataModule(PairDataModule):
         self.prepare_data()
         assert self._labelled is not None
         items = self._labelled[split]
-        paths = [item.label_dir / f"{pair.name}.npz" for item in items for pair in item.pairs]
+        paths = label_paths(items)
         if not paths:
             raise ValueError(f"{self.dataset}: the {split} split has no labelled pairs "
                              f"(sequences {[item.name for item in items]}); see pairs.json in "
                              f"{items[0].label_dir.parent}")
-        for path in paths:
-            if not path.is_file():
-                raise FileNotFoundError(f"label file {path} is listed in {path.parent}/pairs.json "
-                                        f"but does not exist; delete pairs.json to label again")
         return StreetPairs(paths, moving="pipeline" if split == "train" else "auto")
 
     def setup(self, stage: str | None = None) -> None:

@@ -201,6 +201,16 @@ def read_pair(path: str | Path, moving: str) -> dict[str, Any]:
     return pair
 
 
+def label_paths(items: Sequence[SequenceLabels]) -> list[Path]:
+    """The label file of every pair of ``items``; a listed file that is missing is an error."""
+    paths = [item.label_dir / f"{pair.name}.npz" for item in items for pair in item.pairs]
+    for path in paths:
+        if not path.is_file():
+            raise FileNotFoundError(f"label file {path} is listed in {path.parent}/pairs.json "
+                                    f"but does not exist; delete pairs.json to label again")
+    return paths
+
+
 class StreetPairs(Dataset):
     """Label files of one split, read in ``__getitem__``.
 
@@ -394,12 +404,7 @@ class StreetDataModule(PairDataModule):
     def _dataset(self, split: str) -> StreetPairs:
         self.prepare_data()
         assert self._labelled is not None
-        paths = [item.label_dir / f"{pair.name}.npz" for item in self._labelled[split]
-                 for pair in item.pairs]
-        for path in paths:
-            if not path.is_file():
-                raise FileNotFoundError(f"label file {path} is listed in {path.parent}/pairs.json "
-                                        f"but does not exist; delete pairs.json to label again")
+        paths = label_paths(self._labelled[split])
         return StreetPairs(paths, moving="pipeline" if split == "train" else "gt")
 
     def setup(self, stage: str | None = None) -> None:

@@ -61,6 +61,28 @@ def _moving_mask(image_path: str, pair_kind: str) -> np.ndarray | None:
     return np.isin(instance, moving)
 
 
+
+def _side_by_side(image0: np.ndarray, image1: np.ndarray) -> tuple[np.ndarray, tuple]:
+    """A white BGR canvas with the two grey images ``GAP`` apart, and each image's (x, y) shift."""
+    height = max(image0.shape[0], image1.shape[0])
+    offset = image0.shape[1] + GAP
+    canvas = np.full((height, offset + image1.shape[1], 3), 255, np.uint8)
+    canvas[:image0.shape[0], :image0.shape[1]] = image0[..., None]
+    canvas[:image1.shape[0], offset:] = image1[..., None]
+    return canvas, (np.zeros(2), np.array([offset, 0.0]))
+
+
+def _outline(canvas: np.ndarray, mask: np.ndarray, shift: np.ndarray) -> None:
+    """Draw the outer contours of ``mask`` (bool, image pixels) shifted by ``shift`` in place."""
+    import cv2
+
+    if not mask.any():
+        return
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_SIMPLE)
+    contours = [c + shift.astype(np.int32) for c in contours]
+    cv2.drawContours(canvas, contours, -1, MOVING_OUTLINE, 2, cv2.LINE_AA)
+
 def draw_pair(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndarray,
               keypoints1: np.ndarray, gt_matches0: np.ndarray, gt_matches1: np.ndarray,
               moving_mask0: np.ndarray | None = None, moving_mask1: np.ndarray | None = None,
@@ -76,18 +98,10 @@ def draw_pair(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndarray,
     """
     import cv2
 
-    height = max(image0.shape[0], image1.shape[0])
-    offset = image0.shape[1] + GAP
-    canvas = np.full((height, offset + image1.shape[1], 3), 255, np.uint8)
-    canvas[:image0.shape[0], :image0.shape[1]] = image0[..., None]
-    canvas[:image1.shape[0], offset:] = image1[..., None]
-    shifts = (np.zeros(2), np.array([offset, 0.0]))
+    canvas, shifts = _side_by_side(image0, image1)
     for mask, shift in zip((moving_mask0, moving_mask1), shifts):
-        if mask is not None and mask.any():
-            contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
-                                           cv2.CHAIN_APPROX_SIMPLE)
-            contours = [c + shift.astype(np.int32) for c in contours]
-            cv2.drawContours(canvas, contours, -1, MOVING_OUTLINE, 2, cv2.LINE_AA)
+        if mask is not None:
+            _outline(canvas, mask, shift)
     if matches is not None:
         for i, j in np.asarray(matches, np.int64).reshape(-1, 2):
             colour = (UNKNOWN_LINE if gt_matches0[i] == -2 else
@@ -148,20 +162,11 @@ def draw_predictions(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndar
     matches = np.asarray(matches, np.int64).reshape(-1, 2)
     keypoints0 = np.asarray(keypoints0, np.float64).reshape(-1, 2)
     keypoints1 = np.asarray(keypoints1, np.float64).reshape(-1, 2)
-    height = max(image0.shape[0], image1.shape[0])
-    offset = image0.shape[1] + GAP
-    canvas = np.full((height, offset + image1.shape[1], 3), 255, np.uint8)
-    canvas[:image0.shape[0], :image0.shape[1]] = image0[..., None]
-    canvas[:image1.shape[0], offset:] = image1[..., None]
-    shifts = (np.zeros(2), np.array([offset, 0.0]))
+    canvas, shifts = _side_by_side(image0, image1)
     for mask, flags, keypoints, shift in zip((moving_mask0, moving_mask1), (moving0, moving1),
                                              (keypoints0, keypoints1), shifts):
         if mask is not None:
-            if mask.any():
-                contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
-                                               cv2.CHAIN_APPROX_SIMPLE)
-                contours = [c + shift.astype(np.int32) for c in contours]
-                cv2.drawContours(canvas, contours, -1, MOVING_OUTLINE, 2, cv2.LINE_AA)
+            _outline(canvas, mask, shift)
         elif flags is not None:
             for x, y in np.round(keypoints[np.asarray(flags, bool)] + shift).astype(int):
                 cv2.circle(canvas, (int(x), int(y)), 5, MOVING_OUTLINE, 1, cv2.LINE_AA)

@@ -155,6 +155,24 @@ class _WritesMarker:
         return (exec, (f"open({str(self.marker)!r}, 'w').write('pwned')",))
 
 
+def _pickled_globals(path) -> set[tuple[str, str]]:
+    """(module, name) of every global a torch.save file's pickle would import, read statically."""
+    import pickletools
+    import zipfile
+
+    found, strings = set(), []
+    with zipfile.ZipFile(path) as archive:
+        data = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl")))
+    for opcode, arg, _ in pickletools.genops(data):
+        if opcode.name in ("SHORT_BINUNICODE", "BINUNICODE", "UNICODE"):
+            strings.append(arg)
+        elif opcode.name == "STACK_GLOBAL":
+            found.add((strings[-2], strings[-1]))
+        elif opcode.name == "GLOBAL":
+            found.add(tuple(arg.split(" ", 1)))
+    return found
+
+
 def test_malicious_pickle_is_refused_and_never_runs(dg_module_and_checkpoint, tmp_path):
     checkpoint = torch.load(dg_module_and_checkpoint[1], weights_only=True)
     marker = tmp_path / "marker.txt"
@@ -164,9 +182,9 @@ def test_malicious_pickle_is_refused_and_never_runs(dg_module_and_checkpoint, tm
     with pytest.raises(UnsafeCheckpointError, match="refusing to load"):
         dg_plugin.load_matcher(path)
     assert not marker.exists()
-    # Control: the file really does run code under an unsafe load.
-    torch.load(path, weights_only=False)
-    assert marker.read_text() == "pwned"
+    # Control, without running it: the file's pickle really calls builtins.exec on unpickling.
+    # (pickle protocol 2 spells the module __builtin__)
+    assert {("builtins", "exec"), ("__builtin__", "exec")} & _pickled_globals(path)
 
 
 def test_mismatched_architecture_names_keys_and_shapes(dg_module_and_checkpoint, tmp_path):
