@@ -34,12 +34,15 @@ expression through ``torch.compile``, which fuses the gather, products and softm
 
 from __future__ import annotations
 
+import ctypes
 import math
 from typing import Callable, NamedTuple
 
 import torch
 from torch import Tensor
 from torch_geometric.nn import TransformerConv
+
+from dg_plugin import native
 
 # Targets per chunk of the CPU inference path. On an idle 2-core machine 64 targets (keys and
 # values of 64 x k=10 neighbours: 1.3 MB, in a core's L2) were fastest, 256 about 20 % slower;
@@ -238,6 +241,38 @@ def _pulled_back_attention(conv: TransformerConv, x: Tensor, sources: Tensor,
     return out
 
 
+def _native_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
+                      edge_weight: Tensor | None, heads: int) -> Tensor | None:
+    """:func:`_dense_attention` by the fused C kernel (``dg_plugin/native/attention.c``): one
+    pass per target over its ``k`` source rows, nothing of size ``(N k, .)`` written. None when
+    the kernel is unavailable or cannot take these tensors."""
+    library = native.library("attention")
+    edges = None if edges is None else edges.contiguous()
+    # (heads, edge_dim, C): the kernel's edge terms become dot products / axpys over C.
+    edge_weight = None if edge_weight is None else edge_weight.transpose(1, 2).contiguous()
+    if (library is None or projected.dtype != torch.float32
+            or not native.usable(projected, sources, edges, edge_weight)):
+        return None
+    num_nodes, k = sources.shape
+    width = projected.shape[1] // 4
+    out = projected.new_empty(num_nodes, width)
+    edge_dim = 0 if edges is None else edges.shape[-1]
+    arguments = [native.pointer(t) for t in (projected, sources, edges, edge_weight, out)]
+    sizes = [ctypes.c_int64(v) for v in (num_nodes, k, heads, width // heads, edge_dim)]
+    status = []
+
+    def run(begin: int, end: int) -> None:
+        status.append(library.dg_attention_forward(*arguments, *sizes, ctypes.c_int64(begin),
+                                                   ctypes.c_int64(end)))
+
+    native.parallel_rows(num_nodes, run)
+    if any(status):
+        if 2 in status:
+            raise IndexError(f"neighbour table holds a source outside [0, {num_nodes})")
+        return None  # sizes beyond the kernel's fixed limits (k, heads, edge_dim)
+    return out
+
+
 _compiled: dict[str, Callable[..., Tensor]] = {}
 
 
@@ -250,7 +285,8 @@ def _compiled_attention() -> Callable[..., Tensor]:
 
 def transformer_conv(conv: TransformerConv, x: Tensor, table: NeighbourTable,
                      edge_attr: Tensor | None = None, chunk_size: int = CHUNK_SIZE,
-                     workspace: Workspace | None = None, compiled: bool = False) -> Tensor:
+                     workspace: Workspace | None = None, compiled: bool = False,
+                     use_native: bool = True) -> Tensor:
     """``conv(x, edge_index, edge_attr)`` for the regular graph ``table`` (module docstring).
 
     Args:
@@ -261,6 +297,8 @@ def transformer_conv(conv: TransformerConv, x: Tensor, table: NeighbourTable,
         chunk_size: targets per chunk of the CPU inference path.
         workspace: buffers to reuse across calls (one per forward); None allocates them here.
         compiled: without autograd, run the layer through ``torch.compile``.
+        use_native: on CPU without autograd, use the fused C kernel when it is available
+            (:mod:`dg_plugin.native`); False runs the chunked PyTorch form.
 
     Returns:
         ``(N, heads * C)``, as ``conv`` returns.
@@ -281,5 +319,9 @@ def transformer_conv(conv: TransformerConv, x: Tensor, table: NeighbourTable,
     workspace = Workspace() if workspace is None else workspace
     projected = torch.addmm(bias, x, weight.T,
                             out=workspace.get("projected", (x.shape[0], weight.shape[0]), x))
+    if use_native:
+        out = _native_attention(projected, table.sources, edges, edge_weight, conv.heads)
+        if out is not None:
+            return out
     return _chunked_attention(projected, table.sources, edges, edge_weight, conv.heads,
                               chunk_size, workspace)

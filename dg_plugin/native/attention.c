@@ -1,0 +1,119 @@
+/* Fused fixed-degree graph attention: TransformerConv's inference forward on a regular graph.
+ *
+ * For every target i (rows [begin, end)) and head h, with C channels per head and width W = H C:
+ *
+ *   logit_jh = q_ih . k_{s(i,j)}h + (W_e,h^T q_ih) . a_ij          (q already scaled by 1/sqrt C)
+ *   alpha_jh = softmax_j(logit_jh)
+ *   out_ih   = sum_j alpha_jh v_{s(i,j)}h + W_e,h (sum_j alpha_jh a_ij) + skip_ih
+ *
+ * projected: (N, 4W) rows [q | k | v | skip]; sources: (N, k) int64; edges: (N, k, E) or NULL;
+ * edge_weight: (H, E, C) (lin_edge.weight viewed (H, C, E), transposed) or NULL; out: (N, W).
+ * The k + 1 rows a target reads (its own and its k sources') stay in L1 for both passes, so
+ * nothing of size (N k, .) is ever written. */
+
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define MAX_K 64
+#define MAX_HEADS 16
+#define MAX_EDGE 16
+#ifndef PREFETCH_AHEAD
+#define PREFETCH_AHEAD 1
+#endif
+
+static inline float dot(const float *a, const float *b, int64_t n) {
+    float acc = 0.0f;
+#pragma omp simd reduction(+ : acc)
+    for (int64_t c = 0; c < n; ++c) acc += a[c] * b[c];
+    return acc;
+}
+
+int dg_attention_forward(const float *projected, const int64_t *sources, const float *edges,
+                         const float *edge_weight, float *out, int64_t num_nodes, int64_t k,
+                         int64_t heads, int64_t channels, int64_t edge_dim, int64_t begin,
+                         int64_t end) {
+    if (k > MAX_K || heads > MAX_HEADS || edge_dim > MAX_EDGE || k < 1) return 1;
+    const int64_t width = heads * channels, stride = 4 * width;
+    float logits[MAX_HEADS][MAX_K];
+    float query_edge[MAX_HEADS][MAX_EDGE];
+    float edge_sum[MAX_HEADS][MAX_EDGE];
+    for (int64_t i = begin; i < end; ++i) {
+        const float *query = projected + i * stride;
+        const int64_t *row_sources = sources + i * k;
+        const float *row_edges = edges ? edges + i * k * edge_dim : NULL;
+        for (int64_t j = 0; j < k; ++j) {
+            if (row_sources[j] < 0 || row_sources[j] >= num_nodes) return 2;
+        }
+        /* The rows are random L2 misses; asking for the next target's key/value rows now
+         * overlaps their latency with this target's arithmetic. */
+        if (i + PREFETCH_AHEAD < end) {
+            const int64_t *next = sources + (i + PREFETCH_AHEAD) * k;
+            for (int64_t j = 0; j < k; ++j) {
+                if (next[j] < 0 || next[j] >= num_nodes) continue;
+                const char *row = (const char *)(projected + next[j] * stride + width);
+                for (int64_t byte = 0; byte < 2 * width * (int64_t)sizeof(float); byte += 64)
+                    __builtin_prefetch(row + byte, 0, 3);
+            }
+        }
+        if (row_edges) {
+            for (int64_t h = 0; h < heads; ++h) {
+                const float *w = edge_weight + h * edge_dim * channels;
+                for (int64_t e = 0; e < edge_dim; ++e)
+                    query_edge[h][e] = dot(query + h * channels, w + e * channels, channels);
+            }
+        }
+        for (int64_t j = 0; j < k; ++j) {
+            const float *key = projected + row_sources[j] * stride + width;
+            for (int64_t h = 0; h < heads; ++h) {
+                float logit = dot(query + h * channels, key + h * channels, channels);
+                if (row_edges) {
+                    for (int64_t e = 0; e < edge_dim; ++e)
+                        logit += query_edge[h][e] * row_edges[j * edge_dim + e];
+                }
+                logits[h][j] = logit;
+            }
+        }
+        for (int64_t h = 0; h < heads; ++h) {
+            float peak = logits[h][0];
+            for (int64_t j = 1; j < k; ++j) peak = logits[h][j] > peak ? logits[h][j] : peak;
+            float total = 0.0f;
+            for (int64_t j = 0; j < k; ++j) {
+                logits[h][j] = expf(logits[h][j] - peak);
+                total += logits[h][j];
+            }
+            const float inverse = 1.0f / total;
+            for (int64_t j = 0; j < k; ++j) logits[h][j] *= inverse;
+        }
+        float *target = out + i * width;
+        memcpy(target, query + 3 * width, (size_t)width * sizeof(float));
+        for (int64_t j = 0; j < k; ++j) {
+            const float *value = projected + row_sources[j] * stride + 2 * width;
+            for (int64_t h = 0; h < heads; ++h) {
+                const float alpha = logits[h][j];
+                float *t = target + h * channels;
+                const float *v = value + h * channels;
+#pragma omp simd
+                for (int64_t c = 0; c < channels; ++c) t[c] += alpha * v[c];
+            }
+        }
+        if (row_edges) {
+            for (int64_t h = 0; h < heads; ++h) {
+                for (int64_t e = 0; e < edge_dim; ++e) {
+                    float acc = 0.0f;
+                    for (int64_t j = 0; j < k; ++j) acc += logits[h][j] * row_edges[j * edge_dim + e];
+                    edge_sum[h][e] = acc;
+                }
+                const float *w = edge_weight + h * edge_dim * channels;
+                float *t = target + h * channels;
+                for (int64_t e = 0; e < edge_dim; ++e) {
+                    const float weight = edge_sum[h][e];
+                    const float *row = w + e * channels;
+#pragma omp simd
+                    for (int64_t c = 0; c < channels; ++c) t[c] += weight * row[c];
+                }
+            }
+        }
+    }
+    return 0;
+}
