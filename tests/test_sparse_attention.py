@@ -2,7 +2,9 @@
 
 import pytest
 import torch
-from torch_geometric.nn import TransformerConv
+from torch_geometric.nn import PairNorm, TransformerConv
+
+from dg_plugin import native
 
 from dg_plugin.batching import collate_pairs
 from dg_plugin.models import sparse_attention
@@ -190,3 +192,84 @@ def test_dynamicglue_compiled_path_gives_pyg_log_assignment():
         expected = reference(data)["log_assignment"][0]
         torch.testing.assert_close(compiled(data)["log_assignment"][0], expected, atol=1e-5,
                                    rtol=0)
+
+
+needs_native = pytest.mark.skipif(native.library("attention") is None,
+                                  reason="no C compiler for the native kernel here")
+
+
+@needs_native
+@pytest.mark.parametrize("edge_dim", [None, EDGE_DIM])
+@pytest.mark.parametrize("k", [1, 7])
+def test_native_kernel_matches_pyg(edge_dim, k):
+    torch.manual_seed(4)
+    conv = TransformerConv(DIM, DIM // HEADS, heads=HEADS, edge_dim=edge_dim).eval()
+    num_nodes = 131  # more than one thread's rows, not a multiple of anything
+    edge_index = regular_graph(num_nodes, k, seed=k)
+    x = torch.randn(num_nodes, DIM)
+    edge_attr = None if edge_dim is None else torch.randn(edge_index.shape[1], edge_dim)
+    table = neighbour_table(edge_index, num_nodes)
+    with torch.no_grad():
+        expected = conv(x, edge_index, edge_attr)
+        weight, bias = sparse_attention._fused_projection(conv)
+        edge_weight = (None if edge_dim is None
+                       else conv.lin_edge.weight.view(HEADS, DIM // HEADS, edge_dim))
+        out = sparse_attention._native_attention(
+            torch.addmm(bias, x, weight.T), table.sources,
+            None if edge_attr is None else table.edge_table(edge_attr), edge_weight, HEADS)
+        assert out is not None  # the kernel ran, not a fallback
+        torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
+        torch.testing.assert_close(transformer_conv(conv, x, table, edge_attr), expected,
+                                   atol=1e-5, rtol=0)
+
+
+@needs_native
+@pytest.mark.parametrize("with_norm", [True, False])
+@pytest.mark.parametrize("edge_dim", [None, EDGE_DIM])
+def test_fused_residual_update_matches_pyg_pair_norm(with_norm, edge_dim, monkeypatch):
+    """x + PairNorm(conv(x)) from the kernel's running statistics, against PyG's PairNorm,
+    with a message far from zero mean (the centred variance must not cancel badly); the same
+    with the kernels disabled."""
+    torch.manual_seed(5)
+    conv = TransformerConv(DIM, DIM // HEADS, heads=HEADS, edge_dim=edge_dim).eval()
+    with torch.no_grad():
+        conv.lin_skip.bias += 30.0  # message mean ~30, spread ~1
+    norm = PairNorm() if with_norm else None
+    edge_index = regular_graph(97, 5, seed=2)
+    x = torch.randn(97, DIM)
+    edge_attr = None if edge_dim is None else torch.randn(edge_index.shape[1], edge_dim)
+    table = neighbour_table(edge_index, 97)
+    with torch.no_grad():
+        message = conv(x, edge_index, edge_attr)
+        expected = x + (norm(message) if with_norm else message)
+        updated = x.clone()
+        out = sparse_attention.residual_update_(conv, updated, table, edge_attr, norm)
+        assert out.data_ptr() == updated.data_ptr()  # in place: the kernel path ran
+        torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
+        monkeypatch.setattr(sparse_attention.native, "_libraries", {})
+        monkeypatch.setenv("DG_NATIVE", "0")
+        reference = sparse_attention.residual_update_(conv, x.clone(), table, edge_attr, norm)
+        torch.testing.assert_close(reference, expected, atol=1e-5, rtol=0)
+
+
+@needs_native
+def test_native_kernel_rejects_sources_out_of_range():
+    conv = TransformerConv(DIM, DIM // HEADS, heads=HEADS).eval()
+    sources = torch.tensor([[1], [2], [7]])  # node 7 of 3
+    table = sparse_attention.NeighbourTable(sources, None)
+    with torch.no_grad(), pytest.raises(IndexError, match="outside"):
+        transformer_conv(conv, torch.randn(3, DIM), table)
+
+
+@pytest.mark.parametrize("edge_features", [True, False])
+def test_dynamicglue_inference_kernels_give_pyg_matches(edge_features):
+    """Inference (no autograd) runs the native kernels and the fused PairNorm update for one
+    pair and the unfused path for a batch; both equal the PyG reference."""
+    reference, fast = models(edge_features=edge_features)
+    for data in (points_pair(6, 120), collate_pairs([points_pair(7), points_pair(8, 90)])):
+        with torch.no_grad():
+            expected, pred = reference(data), fast(data)
+        for ours, theirs in zip(pred["log_assignment"], expected["log_assignment"]):
+            torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=0)
+        assert torch.equal(pred["matches0"], expected["matches0"])
+        assert torch.equal(pred["matches1"], expected["matches1"])

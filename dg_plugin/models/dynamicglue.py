@@ -314,6 +314,19 @@ class DynamicGlue(Matcher):
                                                      compiled=self.fast_path == "compiled")
         return conv(x, edge_index, edge_attr)
 
+    def _layer(self, conv: TransformerConv, x: Tensor, edge_index: Tensor,
+               table: sparse_attention.NeighbourTable | None, edge_attr: Tensor | None,
+               batch: Tensor, num_pairs: int,
+               workspace: sparse_attention.Workspace) -> Tensor:
+        """One residual layer ``x + PairNorm(conv(x))``; ``x`` may be updated in place."""
+        if (table is not None and num_pairs == 1 and self.fast_path in ("auto", "fast")
+                and not torch.is_grad_enabled() and sparse_attention.supports(conv, edge_attr)):
+            # One graph, inference: the fused kernel also gathers PairNorm's statistics.
+            return sparse_attention.residual_update_(conv, x, table, edge_attr, self.norm,
+                                                     workspace)
+        message = self._attend(conv, x, edge_index, table, edge_attr, workspace)
+        return self._update(x, message, batch, num_pairs)
+
     def match(self, data: dict[str, Any]) -> dict[str, Any]:
         """Match a batch (see :mod:`dg_plugin.batching`); the outputs of the class docstring."""
         use_k = self._check_inputs(data)
@@ -365,12 +378,10 @@ class DynamicGlue(Matcher):
                     cross_table = self._neighbour_table(cross_edges, num_nodes, "cross")
                     edge_input = None if cross_attr is None else scale_edge_features(cross_attr)
                 with record_function("dynamicglue.layers"):
-                    message = self._attend(self.self_layers[layer], x, self_edges, self_table,
-                                           workspace=workspace)
-                    x = self._update(x, message, batch, num_pairs)
-                    message = self._attend(self.cross_layers[layer], x, cross_edges,
-                                           cross_table, edge_input, workspace=workspace)
-                    x = self._update(x, message, batch, num_pairs)
+                    x = self._layer(self.self_layers[layer], x, self_edges, self_table, None,
+                                    batch, num_pairs, workspace)
+                    x = self._layer(self.cross_layers[layer], x, cross_edges, cross_table,
+                                    edge_input, batch, num_pairs, workspace)
         nodes0, nodes1 = x[:num_nodes0], x[num_nodes0:]
 
         outputs: dict[str, list[Tensor]] = {key: [] for key in (

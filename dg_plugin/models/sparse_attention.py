@@ -40,7 +40,7 @@ from typing import Callable, NamedTuple
 
 import torch
 from torch import Tensor
-from torch_geometric.nn import TransformerConv
+from torch_geometric.nn import PairNorm, TransformerConv
 
 from dg_plugin import native
 
@@ -242,10 +242,15 @@ def _pulled_back_attention(conv: TransformerConv, x: Tensor, sources: Tensor,
 
 
 def _native_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
-                      edge_weight: Tensor | None, heads: int) -> Tensor | None:
+                      edge_weight: Tensor | None, heads: int, statistics: bool = False
+                      ) -> Tensor | tuple[Tensor, Tensor] | None:
     """:func:`_dense_attention` by the fused C kernel (``dg_plugin/native/attention.c``): one
-    pass per target over its ``k`` source rows, nothing of size ``(N k, .)`` written. None when
-    the kernel is unavailable or cannot take these tensors."""
+    pass per target over its ``k`` source rows, nothing of size ``(N k, .)`` written.
+
+    With ``statistics`` also returns ``(W + 1,)`` float64: the column sums of the output and the
+    sum of its squared row norms (what PairNorm needs). None when the kernel is unavailable or
+    cannot take these tensors.
+    """
     library = native.library("attention")
     edges = None if edges is None else edges.contiguous()
     # (heads, edge_dim, C): the kernel's edge terms become dot products / axpys over C.
@@ -259,18 +264,82 @@ def _native_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
     edge_dim = 0 if edges is None else edges.shape[-1]
     arguments = [native.pointer(t) for t in (projected, sources, edges, edge_weight, out)]
     sizes = [ctypes.c_int64(v) for v in (num_nodes, k, heads, width // heads, edge_dim)]
-    status = []
+    status, sums = [], []
 
     def run(begin: int, end: int) -> None:
-        status.append(library.dg_attention_forward(*arguments, *sizes, ctypes.c_int64(begin),
-                                                   ctypes.c_int64(end)))
+        partial = (torch.zeros(width + 1, dtype=torch.float64) if statistics else None)
+        status.append(library.dg_attention_forward(*arguments, native.pointer(partial), *sizes,
+                                                   ctypes.c_int64(begin), ctypes.c_int64(end)))
+        sums.append(partial)
 
     native.parallel_rows(num_nodes, run)
     if any(status):
         if 2 in status:
             raise IndexError(f"neighbour table holds a source outside [0, {num_nodes})")
         return None  # sizes beyond the kernel's fixed limits (k, heads, edge_dim)
-    return out
+    return (out, torch.stack(sums).sum(0)) if statistics else out
+
+
+def _native_pair_norm_update(x: Tensor, message: Tensor, sums: Tensor, norm: PairNorm) -> bool:
+    """``x += PairNorm(message)`` of one graph from the kernel's ``sums`` (``(W + 1,)``
+    float64, :func:`_native_attention`), in one pass; False when the kernel is unavailable.
+
+    PairNorm (``scale_individually=False``) is ``scale (m - mean) / sqrt(eps + mean_i |m_i -
+    mean|^2)``; the centred mean square is ``sum_i |m_i|^2 / N - |mean|^2``, in float64.
+    """
+    library = native.library("attention")
+    if library is None or not native.usable(x, message):
+        return False
+    num_nodes, width = x.shape
+    mean = sums[:width] / num_nodes
+    centred = (sums[width] / num_nodes - mean.square().sum()).clamp_min(0.0)
+    alpha = float(norm.scale / math.sqrt(float(norm.eps + centred)))
+    mean32 = mean.to(torch.float32)
+    arguments = [native.pointer(t) for t in (x, message, mean32)]
+
+    def run(begin: int, end: int) -> None:
+        library.dg_pair_norm_update(*arguments, ctypes.c_float(alpha), ctypes.c_int64(width),
+                                    ctypes.c_int64(begin), ctypes.c_int64(end))
+
+    native.parallel_rows(num_nodes, run)
+    return True
+
+
+def residual_update_(conv: TransformerConv, x: Tensor, table: NeighbourTable,
+                     edge_attr: Tensor | None, norm: PairNorm | None,
+                     workspace: Workspace | None = None) -> Tensor:
+    """``x + PairNorm(conv(x))`` (``x + conv(x)`` without ``norm``) for ONE graph (PairNorm
+    over all nodes), written into ``x`` where the native kernel runs (inference, CPU float32),
+    otherwise a new tensor. Returns the updated ``x``.
+
+    The kernel gathers PairNorm's statistics while it writes the messages, so the normalisation
+    and the residual add are one more pass instead of PairNorm's five.
+    """
+    fused = ((norm is None or not norm.scale_individually) and not torch.is_grad_enabled()
+             and x.device.type == "cpu" and x.dtype == torch.float32
+             and not torch.is_autocast_enabled("cpu") and native.library("attention") is not None)
+    if not fused:
+        message = transformer_conv(conv, x, table, edge_attr, workspace=workspace)
+        return x + (message if norm is None else norm(message))
+    workspace = Workspace() if workspace is None else workspace
+    edges = None if edge_attr is None else table.edge_table(edge_attr)
+    weight, bias = _fused_projection(conv)
+    projected = torch.addmm(bias, x, weight.T,
+                            out=workspace.get("projected", (x.shape[0], weight.shape[0]), x))
+    edge_weight = (None if edge_attr is None
+                   else conv.lin_edge.weight.view(conv.heads, conv.out_channels, -1))
+    result = _native_attention(projected, table.sources, edges, edge_weight, conv.heads,
+                               statistics=norm is not None)
+    if result is None:  # tensors the kernel cannot take (sizes beyond its limits)
+        message = _chunked_attention(projected, table.sources, edges, edge_weight, conv.heads,
+                                     CHUNK_SIZE, workspace)
+        return x + (message if norm is None else norm(message))
+    if norm is None:
+        return x.add_(result)
+    message, sums = result
+    if not _native_pair_norm_update(x, message, sums, norm):
+        return x + norm(message)
+    return x
 
 
 _compiled: dict[str, Callable[..., Tensor]] = {}

@@ -8,6 +8,8 @@
  *
  * projected: (N, 4W) rows [q | k | v | skip]; sources: (N, k) int64; edges: (N, k, E) or NULL;
  * edge_weight: (H, E, C) (lin_edge.weight viewed (H, C, E), transposed) or NULL; out: (N, W).
+ * statistics: NULL, or (W + 1) doubles that receive the column sums of the rows written and the
+ * sum of their squared norms (PairNorm's mean and scale, without another pass over out).
  * The k + 1 rows a target reads (its own and its k sources') stay in L1 for both passes, so
  * nothing of size (N k, .) is ever written. */
 
@@ -30,7 +32,8 @@ static inline float dot(const float *a, const float *b, int64_t n) {
 }
 
 int dg_attention_forward(const float *projected, const int64_t *sources, const float *edges,
-                         const float *edge_weight, float *out, int64_t num_nodes, int64_t k,
+                         const float *edge_weight, float *out, double *statistics,
+                         int64_t num_nodes, int64_t k,
                          int64_t heads, int64_t channels, int64_t edge_dim, int64_t begin,
                          int64_t end) {
     if (k > MAX_K || heads > MAX_HEADS || edge_dim > MAX_EDGE || k < 1) return 1;
@@ -114,6 +117,25 @@ int dg_attention_forward(const float *projected, const int64_t *sources, const f
                 }
             }
         }
+        if (statistics) {
+            double squares = 0.0;
+            for (int64_t c = 0; c < width; ++c) {
+                statistics[c] += target[c];
+                squares += (double)target[c] * target[c];
+            }
+            statistics[width] += squares;
+        }
     }
     return 0;
+}
+
+/* x[i] += alpha (message[i] - mean) for rows [begin, end): the residual update with PairNorm. */
+void dg_pair_norm_update(float *x, const float *message, const float *mean, float alpha,
+                         int64_t width, int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+        float *row = x + i * width;
+        const float *m = message + i * width;
+#pragma omp simd
+        for (int64_t c = 0; c < width; ++c) row[c] += alpha * (m[c] - mean[c]);
+    }
 }
