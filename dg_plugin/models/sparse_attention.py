@@ -264,20 +264,14 @@ def _native_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
     edge_dim = 0 if edges is None else edges.shape[-1]
     arguments = [native.pointer(t) for t in (projected, sources, edges, edge_weight, out)]
     sizes = [ctypes.c_int64(v) for v in (num_nodes, k, heads, width // heads, edge_dim)]
-    status, sums = [], []
-
-    def run(begin: int, end: int) -> None:
-        partial = (torch.zeros(width + 1, dtype=torch.float64) if statistics else None)
-        status.append(library.dg_attention_forward(*arguments, native.pointer(partial), *sizes,
-                                                   ctypes.c_int64(begin), ctypes.c_int64(end)))
-        sums.append(partial)
-
-    native.parallel_rows(num_nodes, run)
-    if any(status):
-        if 2 in status:
-            raise IndexError(f"neighbour table holds a source outside [0, {num_nodes})")
-        return None  # sizes beyond the kernel's fixed limits (k, heads, edge_dim)
-    return (out, torch.stack(sums).sum(0)) if statistics else out
+    sums = torch.empty(width + 1, dtype=torch.float64) if statistics else None
+    status = library.dg_attention_forward(*arguments, native.pointer(sums), *sizes,
+                                          native.threads())
+    if status == 2:
+        raise IndexError(f"neighbour table holds a source outside [0, {num_nodes})")
+    if status:
+        return None  # sizes beyond the kernel's fixed limits (k, heads, edge_dim), or no memory
+    return (out, sums) if statistics else out
 
 
 def _native_pair_norm_update(x: Tensor, message: Tensor, sums: Tensor, norm: PairNorm) -> bool:
@@ -295,13 +289,9 @@ def _native_pair_norm_update(x: Tensor, message: Tensor, sums: Tensor, norm: Pai
     centred = (sums[width] / num_nodes - mean.square().sum()).clamp_min(0.0)
     alpha = float(norm.scale / math.sqrt(float(norm.eps + centred)))
     mean32 = mean.to(torch.float32)
-    arguments = [native.pointer(t) for t in (x, message, mean32)]
-
-    def run(begin: int, end: int) -> None:
-        library.dg_pair_norm_update(*arguments, ctypes.c_float(alpha), ctypes.c_int64(width),
-                                    ctypes.c_int64(begin), ctypes.c_int64(end))
-
-    native.parallel_rows(num_nodes, run)
+    library.dg_pair_norm_update(native.pointer(x), native.pointer(message), native.pointer(mean32),
+                                ctypes.c_float(alpha), ctypes.c_int64(num_nodes),
+                                ctypes.c_int64(width), native.threads())
     return True
 
 

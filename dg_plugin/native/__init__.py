@@ -10,7 +10,7 @@ do each job in one pass over the data that stays in cache; they compute the same
 PyTorch reference they replace (tested to 1e-5), which stays the path on GPU, under autograd,
 and wherever no C compiler is found.
 
-Build: ``cc -O3 -march=native -fopenmp-simd -shared`` of the sources in this folder (a second or
+Build: ``cc -O3 -march=native -fopenmp -shared`` of the sources in this folder (a second or
 two), cached as ``<name>-<hash>.so`` in ``$DG_NATIVE_CACHE`` (default
 ``~/.cache/dg_plugin/native``). The hash covers the source, the flags, the compiler's version and
 the CPU's feature flags, so a cache shared between machines never loads code built for another
@@ -18,9 +18,13 @@ CPU. The library is written to a temporary file and renamed into place, so concu
 interrupted builds never leave a partial file. ``DG_NATIVE=0`` disables the kernels (the PyTorch
 path runs); a failed build warns once and falls back the same way.
 
-Threads: each kernel works on a range of rows; :func:`parallel_rows` splits the rows over
-``torch.get_num_threads()`` Python threads, which run in parallel because ctypes releases the
-GIL during a foreign call.
+Threads: the kernels split their rows with OpenMP (``parallel.h``) and are passed
+``torch.get_num_threads()``. They link ``libgomp.so.1``, which the dynamic loader resolves to
+the copy PyTorch has already loaded, so they run on PyTorch's own OpenMP threads. That matters
+on a small CPU: after a GEMM PyTorch's workers spin for a while waiting for more work, and a
+kernel run on a second pool of threads (Python threads, say) had to share the cores with them.
+On 2 cores that made the attention kernel 1.9x slower after a GEMM (6.6 instead of 3.5 ms).
+:func:`parallel_rows` remains for kernels that take a row range from Python.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ import torch
 from torch import Tensor
 
 SOURCE_DIR = Path(__file__).resolve().parent
-FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fPIC", "-shared", "-std=c11")
+FLAGS = ("-O3", "-march=native", "-fopenmp", "-fPIC", "-shared", "-std=c11")
 
 _lock = threading.Lock()
 _libraries: dict[str, ctypes.CDLL | None] = {}
@@ -83,7 +87,8 @@ def _build(name: str) -> Path:
     compiler = _compiler()
     if compiler is None:
         raise RuntimeError("no C compiler (cc, gcc or clang) on PATH")
-    source = (SOURCE_DIR / f"{name}.c").read_bytes()
+    source = b"".join(path.read_bytes() for path in
+                      [SOURCE_DIR / f"{name}.c", *sorted(SOURCE_DIR.glob("*.h"))])
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True).stdout
     key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), version.encode(),
                                      _cpu_flags().encode()])).hexdigest()[:16]
@@ -94,8 +99,8 @@ def _build(name: str) -> Path:
     handle, temporary = tempfile.mkstemp(prefix=f".{name}-", suffix=".so", dir=target.parent)
     os.close(handle)
     try:
-        result = subprocess.run([compiler, *FLAGS, str(SOURCE_DIR / f"{name}.c"), "-o",
-                                 temporary, "-lm", "-pthread"], capture_output=True, text=True)
+        result = subprocess.run([compiler, *FLAGS, f"-I{SOURCE_DIR}", str(SOURCE_DIR / f"{name}.c"),
+                                 "-o", temporary, "-lm"], capture_output=True, text=True)
         if result.returncode != 0:
             raise RuntimeError(f"{compiler} failed on {name}.c:\n{result.stderr[-2000:]}")
         os.replace(temporary, target)
@@ -133,6 +138,11 @@ def usable(*tensors: Tensor | None) -> bool:
 def pointer(tensor: Tensor | None) -> ctypes.c_void_p:
     """The data pointer of a contiguous tensor (NULL for None)."""
     return ctypes.c_void_p(None if tensor is None else tensor.data_ptr())
+
+
+def threads() -> ctypes.c_int64:
+    """PyTorch's intra-op thread count, as the kernels' ``max_threads`` argument."""
+    return ctypes.c_int64(torch.get_num_threads())
 
 
 def parallel_rows(num_rows: int, run: Callable[[int, int], None], min_rows: int = 64) -> None:

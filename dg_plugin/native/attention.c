@@ -15,7 +15,10 @@
 
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
+
+#include "parallel.h"
 
 #define MAX_K 64
 #define MAX_HEADS 16
@@ -31,12 +34,10 @@ static inline float dot(const float *a, const float *b, int64_t n) {
     return acc;
 }
 
-int dg_attention_forward(const float *projected, const int64_t *sources, const float *edges,
-                         const float *edge_weight, float *out, double *statistics,
-                         int64_t num_nodes, int64_t k,
-                         int64_t heads, int64_t channels, int64_t edge_dim, int64_t begin,
-                         int64_t end) {
-    if (k > MAX_K || heads > MAX_HEADS || edge_dim > MAX_EDGE || k < 1) return 1;
+static int attention_rows(const float *projected, const int64_t *sources, const float *edges,
+                          const float *edge_weight, float *out, double *statistics,
+                          int64_t num_nodes, int64_t k, int64_t heads, int64_t channels,
+                          int64_t edge_dim, int64_t begin, int64_t end) {
     const int64_t width = heads * channels, stride = 4 * width;
     float logits[MAX_HEADS][MAX_K];
     float query_edge[MAX_HEADS][MAX_EDGE];
@@ -129,13 +130,52 @@ int dg_attention_forward(const float *projected, const int64_t *sources, const f
     return 0;
 }
 
-/* x[i] += alpha (message[i] - mean) for rows [begin, end): the residual update with PairNorm. */
+/* All rows, over the OpenMP threads (PyTorch's own pool: see native/__init__.py). Returns 0,
+ * 1 when k, heads or edge_dim exceed the fixed limits, 2 for a source outside [0, num_nodes),
+ * 3 when out of memory. statistics (if not NULL) is overwritten. */
+int dg_attention_forward(const float *projected, const int64_t *sources, const float *edges,
+                         const float *edge_weight, float *out, double *statistics,
+                         int64_t num_nodes, int64_t k, int64_t heads, int64_t channels,
+                         int64_t edge_dim, int64_t max_threads) {
+    if (k > MAX_K || heads > MAX_HEADS || edge_dim > MAX_EDGE || k < 1) return 1;
+    const int64_t slots = heads * channels + 1;
+    const int threads = dg_threads(num_nodes, 64, max_threads);
+    double *partial = NULL;
+    if (statistics) {
+        partial = calloc((size_t)(threads * slots), sizeof(double));
+        if (!partial) return 3;
+    }
+    int status = 0;
+#pragma omp parallel num_threads(threads) reduction(| : status)
+    {
+        int64_t begin, end;
+        dg_thread_rows(num_nodes, &begin, &end);
+        status |= attention_rows(projected, sources, edges, edge_weight, out,
+                                 partial ? partial + dg_thread() * slots : NULL, num_nodes, k,
+                                 heads, channels, edge_dim, begin, end);
+    }
+    if (statistics) {
+        for (int64_t c = 0; c < slots; ++c) {
+            statistics[c] = 0.0;
+            for (int t = 0; t < threads; ++t) statistics[c] += partial[t * slots + c];
+        }
+        free(partial);
+    }
+    return status;
+}
+
+/* x[i] += alpha (message[i] - mean) for all rows: the residual update with PairNorm. */
 void dg_pair_norm_update(float *x, const float *message, const float *mean, float alpha,
-                         int64_t width, int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-        float *row = x + i * width;
-        const float *m = message + i * width;
+                         int64_t num_nodes, int64_t width, int64_t max_threads) {
+#pragma omp parallel num_threads(dg_threads(num_nodes, 64, max_threads))
+    {
+        int64_t begin, end;
+        dg_thread_rows(num_nodes, &begin, &end);
+        for (int64_t i = begin; i < end; ++i) {
+            float *row = x + i * width;
+            const float *m = message + i * width;
 #pragma omp simd
-        for (int64_t c = 0; c < width; ++c) row[c] += alpha * (m[c] - mean[c]);
+            for (int64_t c = 0; c < width; ++c) row[c] += alpha * (m[c] - mean[c]);
+        }
     }
 }
