@@ -10,9 +10,11 @@ size, ``--warmup`` untimed calls (they also absorb ``torch.compile``), then ``--
 calls per matcher (median, p10, p90). Weights are random (untrained): the timings are those of
 the published sizes (9 layers, d = 256, 4 heads), not of trained models; for kornia's adaptive
 LightGlue random weights make early stopping and pruning meaningless (its confidences are
-arbitrary), so that row is only indicative. DynamicGlue runs as ``fast`` (the eager dense
-fast path), ``compiled`` (the same through ``torch.compile``) and ``pyg`` (PyG's
-``TransformerConv``, the reference).
+arbitrary), so that row is only indicative. DynamicGlue runs as ``fast`` (the dense fast path
+with the native C kernels of ``dg_plugin.native``: attention, graph formation, head), ``torch``
+(the same fast path in PyTorch operators only, as on a machine without a C compiler),
+``compiled`` (the layers through ``torch.compile``) and ``pyg`` (PyG's ``TransformerConv``, the
+reference).
 
 Inputs (``--inputs``): ``street`` (default): three frames of a ``dg_plugin.sim`` street scene at
 1920x960 (SIFT finds about 4900 keypoints there), 128-D RootSIFT from
@@ -78,7 +80,7 @@ STREET_CACHE_VERSION = 1
 TUNED_ALLOCATOR_ENV = {"MALLOC_MMAP_THRESHOLD_": str(32 * 1024 * 1024),
                        "MALLOC_TRIM_THRESHOLD_": str(8 * 1024 ** 3)}
 MATCHERS = ("dynamicglue", "lightglue", "kornia_lightglue", "superglue", "mnn")
-VARIANTS = {"dynamicglue": ("fast", "compiled", "pyg"), "lightglue": ("full",),
+VARIANTS = {"dynamicglue": ("fast", "torch", "compiled", "pyg"), "lightglue": ("full",),
             "kornia_lightglue": ("full", "adaptive"), "superglue": ("default",),
             "mnn": ("default",)}
 TRAIN_MATCHERS = (("dynamicglue", "fast"), ("dynamicglue", "pyg"), ("lightglue", "full"))
@@ -250,9 +252,17 @@ def build_matcher(model: str, variant: str, input_dim: int = DESCRIPTOR_DIM
     torch.manual_seed(0)
     projection = None if input_dim == DESCRIPTOR_DIM else input_dim
     if model == "dynamicglue":
+        from dg_plugin import native
         from dg_plugin.models.dynamicglue import DynamicGlue
-        matcher = DynamicGlue(fast_path=variant, input_dim=projection)
-        return matcher, matcher
+        matcher = DynamicGlue(fast_path="fast" if variant == "torch" else variant,
+                              input_dim=projection)
+        if variant != "torch":
+            return matcher, matcher
+
+        def run_without_kernels(pair: dict[str, Any]) -> Any:
+            with native.disabled():
+                return matcher(pair)
+        return matcher, run_without_kernels
     if model == "lightglue":
         from dg_plugin.models.lightglue import LightGlue
         matcher = LightGlue(depth_confidence=-1.0, width_confidence=-1.0, input_dim=projection)

@@ -48,3 +48,13 @@ def test_parallel_rows_covers_every_row_once():
     seen.clear()
     native.parallel_rows(5, lambda begin, end: seen.extend(range(begin, end)))
     assert seen == list(range(5))
+
+
+def test_disabled_block_turns_kernels_off_and_back_on(monkeypatch):
+    monkeypatch.delenv("DG_NATIVE", raising=False)
+    with native.disabled():
+        assert not native.enabled() and native.library("attention") is None
+        with native.disabled():
+            assert not native.enabled()
+        assert not native.enabled()
+    assert native.enabled()

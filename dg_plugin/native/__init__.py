@@ -29,6 +29,7 @@ On 2 cores that made the attention kernel 1.9x slower after a GEMM (6.6 instead 
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import os
@@ -39,7 +40,7 @@ import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import torch
 from torch import Tensor
@@ -53,9 +54,27 @@ _pool: ThreadPoolExecutor | None = None
 _pool_size = 0
 
 
+_disabled_depth = 0
+
+
 def enabled() -> bool:
-    """Whether native kernels may be used (``DG_NATIVE`` is not ``0``)."""
-    return os.environ.get("DG_NATIVE", "1") != "0"
+    """Whether native kernels may be used (``DG_NATIVE`` is not ``0``, not inside
+    :func:`disabled`)."""
+    return _disabled_depth == 0 and os.environ.get("DG_NATIVE", "1") != "0"
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Run the PyTorch reference paths inside this block (process-wide; for benchmarks and
+    tests that compare the two)."""
+    global _disabled_depth
+    with _lock:
+        _disabled_depth += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _disabled_depth -= 1
 
 
 def cache_dir() -> Path:
