@@ -157,6 +157,7 @@ def test_tiny_run_writes_csv_markdown_and_plot(tmp_path):
     bench.main(["--inputs", "random", "--sizes", "64", "--repeats", "1", "--warmup", "0",
                 "--matchers", "dynamicglue", "kornia_lightglue", "mnn",
                 "--skip", "dynamicglue:compiled", "dynamicglue:pyg", "kornia_lightglue:adaptive",
+                "dynamicglue:torch",
                 "--train-sizes", "64", "--allocator", "default", "--out", str(tmp_path)])
     rows = bench.read_csv(tmp_path / "bench.csv")
     assert {(r["model"], r["variant"], r["num_keypoints"]) for r in rows} == {
