@@ -16,10 +16,13 @@ is ``N_total + m``, with ``batch = cat(batch0, batch1)`` giving the pair (= the 
 
 from __future__ import annotations
 
+import ctypes
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from dg_plugin import native
 from dg_plugin.batching import pair_slices
 
 
@@ -34,22 +37,31 @@ def topk_indices(values: Tensor, k: int, dim: int = 1, largest: bool = True) -> 
     depends on whether it partially sorts or selects), and SIFT returns one location several
     times, once per orientation, so equal distances are common. Taking the lower index, as
     ONNX's ``TopK`` does, makes the graph a function of the input (and the exported model,
-    :mod:`dg_plugin.onnx`, equal to this one). Only rows with a tie at the k-th place are
-    sorted (stable) again.
+    :mod:`dg_plugin.onnx`, equal to this one). The result is the first ``k`` of
+    ``values.argsort(dim, descending=largest, stable=True)``: ordered by value, equal values by
+    index (``torch.topk`` orders equal values inside the ``k`` arbitrarily too). Only rows with a
+    tie at the k-th place are sorted (stable) again.
     """
     if dim == 0:
         # topk along rows of a contiguous copy: 2.4x faster than along the strided dim (4096^2).
         return topk_indices(values.T.contiguous(), k, 1, largest).T
     if k >= values.shape[1]:
-        return values.topk(k, dim=1, largest=largest).indices
+        return values.argsort(dim=1, descending=largest, stable=True)[:, :k]
     top = values.topk(k + 1, dim=1, largest=largest)
-    indices = top.indices[:, :k]
+    indices = _order_ties_by_index(values, top.indices[:, :k], largest)
     tied = top.values[:, k - 1] == top.values[:, k]
     if bool(tied.any()):
         rows = torch.nonzero(tied).squeeze(1)
-        indices = indices.clone()
         indices[rows] = _lowest_index_topk(values[rows], top.values[rows, k - 1:k], k, largest)
     return indices
+
+
+def _order_ties_by_index(values: Tensor, indices: Tensor, largest: bool) -> Tensor:
+    """``indices (R, k)`` of the best ``k`` of each row of ``values`` reordered by value, equal
+    values by index: a stable sort by value of the indices sorted first (``(R, k)`` only)."""
+    indices = indices.sort(dim=1).values
+    order = values.gather(1, indices).argsort(dim=1, descending=largest, stable=True)
+    return indices.gather(1, order)
 
 
 def _lowest_index_topk(values: Tensor, kth: Tensor, k: int, largest: bool) -> Tensor:
@@ -72,8 +84,52 @@ def _lowest_index_topk(values: Tensor, kth: Tensor, k: int, largest: bool) -> Te
     return kept.gather(1, order)
 
 
+def squared_pixel_distance(points0: Tensor, points1: Tensor) -> Tensor:
+    """``(N, M)`` squared distances ``(x0 - x1)^2 + (y0 - y1)^2`` of ``(N, 2)`` and ``(M, 2)``.
+
+    Written out as separate subtractions, products and one sum (no matrix product, no ``pow``):
+    each rounds once, so this, its ONNX export (:func:`dg_plugin.onnx.pixel_distance`) and the
+    native kernel give the same bits, and near ties order the same way everywhere.
+    """
+    dx = points0[:, None, 0] - points1[None, :, 0]
+    dy = points0[:, None, 1] - points1[None, :, 1]
+    return dx * dx + dy * dy
+
+
+def _native_self_knn(points: Tensor, k: int) -> Tensor | None:
+    """The first ``k`` of each row of ``squared_pixel_distance(points, points)`` with an
+    infinite diagonal, as :func:`topk_indices` (smallest) returns them, by the C kernel
+    (``dg_plugin/native/graph.c``): distances computed on the fly, no ``(n, n)`` matrix.
+    ``(n, k)``, or None where the kernel is unavailable or cannot take ``points (n, 2)``
+    (not CPU float32, autograd, or not finite: the reference decides those orders)."""
+    library = native.library("graph")
+    if library is None or points.dtype != torch.float32:
+        return None
+    xs, ys = points[:, 0].contiguous(), points[:, 1].contiguous()
+    if not native.usable(xs, ys) or not bool(torch.isfinite(points).all()):
+        return None
+    n = points.shape[0]
+    neighbours = torch.empty(n, k, dtype=torch.long)
+    status = []
+
+    def run(begin: int, end: int) -> None:
+        status.append(library.dg_self_knn(
+            native.pointer(xs), native.pointer(ys), ctypes.c_int64(n), ctypes.c_int64(k),
+            native.pointer(neighbours), ctypes.c_int64(begin), ctypes.c_int64(end)))
+
+    native.parallel_rows(n, run)
+    if 2 in status:
+        raise MemoryError(f"self kNN kernel: no memory for a row of {n} distances")
+    if any(status):
+        raise ValueError(f"self kNN kernel got k={k} for {n} keypoints")
+    return neighbours
+
+
 def self_knn_edges(keypoints: Tensor, ptr: Tensor, k: int) -> Tensor:
     """Link every keypoint to its ``k`` nearest keypoints of the same image (itself excluded).
+
+    Distances are :func:`squared_pixel_distance`; on CPU float32 without autograd a C kernel
+    (:mod:`dg_plugin.native`) computes the same edges without the ``(N_b, N_b)`` matrix.
 
     Args:
         keypoints: ``(N_total, 2)`` pixel coordinates (x, y) of one image side of a batch.
@@ -93,9 +149,11 @@ def self_knn_edges(keypoints: Tensor, ptr: Tensor, k: int) -> Tensor:
         k_pair = min(k, n - 1)
         if k_pair <= 0:
             continue
-        distance = torch.cdist(points, points)
-        distance.fill_diagonal_(float("inf"))
-        neighbours = topk_indices(distance, k_pair, largest=False)  # (n, k_pair)
+        neighbours = _native_self_knn(points, k_pair)  # (n, k_pair)
+        if neighbours is None:
+            distance = squared_pixel_distance(points, points)
+            distance.fill_diagonal_(float("inf"))
+            neighbours = topk_indices(distance, k_pair, largest=False)
         targets = torch.arange(n, device=points.device).repeat_interleave(k_pair)
         edges.append(torch.stack([neighbours.reshape(-1), targets]) + pair.start)
     return torch.cat(edges, 1) if edges else _empty_edges(keypoints.device)
@@ -106,11 +164,76 @@ def descriptor_similarity(descriptors0: Tensor, descriptors1: Tensor) -> Tensor:
     return F.normalize(descriptors0, dim=-1) @ F.normalize(descriptors1, dim=-1).transpose(-1, -2)
 
 
+def _native_cross_topk(similarity: Tensor, k_row: int, k_col: int
+                       ) -> tuple[Tensor, Tensor] | None:
+    """``topk_indices(similarity, k_row)`` ``(n, k_row)`` and ``topk_indices(similarity, k_col,
+    dim=0).T`` ``(m, k_col)`` in one pass over ``similarity (n, m)`` by the C kernel
+    (``dg_plugin/native/graph.c``), without the transposed copy. None where the kernel is
+    unavailable or cannot take ``similarity``, and when it holds a NaN (torch's NaN order is the
+    reference's business; the kernel notices NaN in its pass, no extra check)."""
+    library = native.library("graph")
+    if (library is None or similarity.dtype != torch.float32
+            or not native.usable(similarity)):
+        return None
+    n, m = similarity.shape
+    sources1 = torch.empty(n, k_row, dtype=torch.long)
+    # Every row range keeps its own column lists (no locks); merged in row-range order below.
+    ranges: list[tuple[int, Tensor, Tensor]] = []
+    status = []
+
+    def run(begin: int, end: int) -> None:
+        values, indices = torch.empty(m, k_col), torch.empty(m, k_col, dtype=torch.long)
+        ranges.append((begin, values, indices))
+        status.append(library.dg_cross_topk(
+            native.pointer(similarity), ctypes.c_int64(n), ctypes.c_int64(m),
+            ctypes.c_int64(k_row), ctypes.c_int64(k_col), native.pointer(sources1),
+            native.pointer(values), native.pointer(indices), ctypes.c_int64(begin),
+            ctypes.c_int64(end)))
+
+    native.parallel_rows(n, run)
+    if 3 in status:
+        return None
+    if 2 in status:
+        raise MemoryError(f"cross top-k kernel: no memory for rows of {m} similarities")
+    if any(status):
+        raise ValueError(f"cross top-k kernel got k={k_row}, {k_col} for a {n} x {m} similarity")
+    if len(ranges) == 1:
+        return sources1, ranges[0][2]
+    ranges.sort(key=lambda entry: entry[0])
+    bounds = [begin for begin, _, _ in ranges] + [n]
+    counts = torch.tensor([min(stop - begin, k_col) for begin, stop in zip(bounds, bounds[1:])])
+    values = torch.stack([entry[1] for entry in ranges])
+    indices = torch.stack([entry[2] for entry in ranges])
+    sources0 = torch.empty(m, k_col, dtype=torch.long)
+    merge_status = []
+
+    def merge(begin: int, end: int) -> None:
+        merge_status.append(library.dg_cross_merge(
+            native.pointer(values), native.pointer(indices), native.pointer(counts),
+            ctypes.c_int64(len(ranges)), ctypes.c_int64(m), ctypes.c_int64(k_col),
+            native.pointer(sources0), ctypes.c_int64(begin), ctypes.c_int64(end)))
+
+    native.parallel_rows(m, merge)
+    if any(merge_status):
+        raise ValueError(f"cross top-k merge got {len(ranges)} row ranges for k={k_col}")
+    return sources1, sources0
+
+
+def _row_and_column_argmax(similarity: Tensor) -> tuple[Tensor, Tensor]:
+    """``best1 (n,)``, ``best0 (m,)``: the first index of each row's / column's maximum."""
+    # argmax along rows of a contiguous copy: 1.9x faster than dim=0 at 4096^2.
+    return similarity.argmax(dim=1), similarity.T.contiguous().argmax(dim=1)
+
+
 def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, ptr1: Tensor,
-                     k: int, similarities: list[Tensor] | None = None) -> tuple[Tensor, Tensor]:
+                     k: int, similarities: list[Tensor] | None = None,
+                     argmaxes: list[tuple[Tensor, Tensor]] | None = None
+                     ) -> tuple[Tensor, Tensor]:
     """Link every keypoint to the ``k`` most similar descriptors of the other image of its pair.
 
-    Similarity is :func:`descriptor_similarity` (cosine), per pair.
+    Similarity is :func:`descriptor_similarity` (cosine), per pair. On CPU float32 without
+    autograd a C kernel (:mod:`dg_plugin.native`) takes the top-k along rows and columns (and
+    so the argmaxes) in one pass over the similarity.
 
     Args:
         descriptors0: ``(N_total, D)`` descriptors (or embeddings) of image 0.
@@ -119,11 +242,16 @@ def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, p
         k: sources per target, capped at the other image's keypoint count.
         similarities: when a list is given, each pair's ``(N_b, M_b)`` similarity is appended
             to it (so a caller reuses the one matrix product instead of computing it again).
+        argmaxes: when a list is given, each pair's ``(best1 (N_b,), best0 (M_b,))`` is appended:
+            the first index of the maximum of each row / column of the similarity, as
+            :func:`mutual_nearest_matches` takes them (-1 where the other image is empty).
 
     Returns:
         ``edges_0to1 (2, E01)``: row 0 indexes ``descriptors0`` (source), row 1 ``descriptors1``
         (target), ``min(k, N_b)`` sources per keypoint of image 1; and ``edges_1to0 (2, E10)``:
-        row 0 indexes ``descriptors1`` (source), row 1 ``descriptors0`` (target).
+        row 0 indexes ``descriptors1`` (source), row 1 ``descriptors0`` (target). Each target's
+        sources are ordered by decreasing similarity, equal values by index
+        (:func:`topk_indices`).
     """
     device = descriptors0.device
     edges_0to1, edges_1to0 = [], []
@@ -132,17 +260,27 @@ def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, p
         if n == 0 or m == 0:
             if similarities is not None:
                 similarities.append(descriptors0.new_empty(n, m))
+            if argmaxes is not None:
+                argmaxes.append((torch.full((n,), -1, device=device),
+                                 torch.full((m,), -1, device=device)))
             continue
         similarity = descriptor_similarity(descriptors0[pair0], descriptors1[pair1])  # (n, m)
         if similarities is not None:
             similarities.append(similarity)
-        k_from1 = min(k, m)
-        sources1 = topk_indices(similarity, k_from1)  # (n, k): image-1 sources of each i
+        k_from1, k_from0 = min(k, m), min(k, n)
+        native_sources = _native_cross_topk(similarity, k_from1, k_from0)
+        if native_sources is not None:
+            sources1, sources0 = native_sources  # (n, k_from1), (m, k_from0)
+            if argmaxes is not None:
+                argmaxes.append((sources1[:, 0], sources0[:, 0]))  # top-1 = first maximum
+        else:
+            sources1 = topk_indices(similarity, k_from1)  # (n, k): image-1 sources of each i
+            sources0 = topk_indices(similarity, k_from0, dim=0).T  # (m, k): image-0 sources of j
+            if argmaxes is not None:
+                argmaxes.append(_row_and_column_argmax(similarity))
         targets0 = torch.arange(n, device=device).repeat_interleave(k_from1)
         edges_1to0.append(torch.stack([sources1.reshape(-1) + pair1.start,
                                        targets0 + pair0.start]))
-        k_from0 = min(k, n)
-        sources0 = topk_indices(similarity, k_from0, dim=0).T  # (m, k): image-0 sources of j
         targets1 = torch.arange(m, device=device).repeat_interleave(k_from0)
         edges_0to1.append(torch.stack([sources0.reshape(-1) + pair0.start,
                                        targets1 + pair1.start]))
@@ -151,22 +289,31 @@ def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, p
     return edges_0to1_t, edges_1to0_t
 
 
-def mutual_nearest_matches(similarity: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def mutual_nearest_matches(similarity: Tensor, best1: Tensor | None = None,
+                           best0: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Mutual nearest neighbours of one pair's similarity matrix.
 
     Args:
         similarity: ``(N, M)`` cosine similarities.
+        best1: ``(N,)`` the first index of each row's maximum, when already known (the
+            ``argmaxes`` of :func:`cross_topk_edges`); computed here when None.
+        best0: ``(M,)`` the same for each column; given together with ``best1``.
 
     Returns:
         ``index0 (K,)``, ``index1 (K,)`` of the mutual row/column maxima and their ``weights (K,)``,
         the similarity clamped to ``[0, 1]`` (anti-correlated descriptors give no support).
     """
     n, m = similarity.shape
+    if (best1 is None) != (best0 is None):
+        raise ValueError("best1 and best0 are given together or not at all")
+    if best1 is not None and (tuple(best1.shape) != (n,) or tuple(best0.shape) != (m,)):
+        raise ValueError(f"best1 of shape {tuple(best1.shape)} and best0 of shape "
+                         f"{tuple(best0.shape)} do not fit a similarity of shape {(n, m)}")
     if n == 0 or m == 0:
         empty = torch.empty(0, dtype=torch.long, device=similarity.device)
         return empty, empty, similarity.new_empty(0)
-    best1 = similarity.argmax(dim=1)  # (n,)
-    best0 = similarity.T.contiguous().argmax(dim=1)  # (m,); 1.9x faster than dim=0 at 4096^2
+    if best1 is None:
+        best1, best0 = _row_and_column_argmax(similarity)
     index0 = torch.arange(n, device=similarity.device)
     mutual = best0[best1] == index0
     index0, index1 = index0[mutual], best1[mutual]

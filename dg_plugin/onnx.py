@@ -10,10 +10,10 @@
 modules and weights) and computes the same function for one pair, written with operators ONNX
 has:
 
-- graph formation: the self kNN by ``topk`` on the pixel distances (computed like
-  ``torch.cdist`` does on CPU, ``|a|^2 + |b|^2 - 2 a.b`` as one matrix product, so near ties
-  break the same way) and the cross top-k on the cosine similarity of the descriptors, both as
-  dense ``(N, k)`` neighbour tables, since every keypoint receives exactly ``k`` edges;
+- graph formation: the self kNN by ``topk`` on the squared pixel distances (the exact
+  ``(x0 - x1)^2 + (y0 - y1)^2`` of :func:`pixel_distance`, so near ties break the same way) and
+  the cross top-k on the cosine similarity of the descriptors, both as dense ``(N, k)``
+  neighbour tables, since every keypoint receives exactly ``k`` edges;
 - the lightweight mutual-nearest-neighbour matching as a weight per keypoint (0 unless mutual)
   instead of indexing, the weighted 8-point of
   :func:`dg_plugin.geometry.weighted_fundamental_exportable` (no SVD / ``eigh``, which ONNX
@@ -50,7 +50,7 @@ from torch import Tensor, nn
 from dg_plugin.geometry import (intrinsics_from_image_size, normalize_keypoints_exportable,
                                 symmetric_epipolar_distance_exportable,
                                 weighted_fundamental_exportable)
-from dg_plugin.graph import topk_indices
+from dg_plugin.graph import squared_pixel_distance, topk_indices
 from dg_plugin.io import write_atomic
 
 def _topk_indices(values: Tensor, k: int, dim: int = 1, largest: bool = True) -> Tensor:
@@ -73,13 +73,10 @@ OPSET = 17
 
 
 def pixel_distance(points0: Tensor, points1: Tensor) -> Tensor:
-    """``(N, M)`` Euclidean distances, computed as ``torch.cdist`` computes them on CPU for more
-    than 25 points (one matrix product of the padded coordinates, clamped at 0, square root)."""
-    norm0 = points0.square().sum(-1, keepdim=True)
-    norm1 = points1.square().sum(-1, keepdim=True)
-    padded0 = torch.cat([points0 * -2, norm0, torch.ones_like(norm0)], -1)
-    padded1 = torch.cat([points1, torch.ones_like(norm1), norm1], -1)
-    return (padded0 @ padded1.T).clamp_min(0.0).sqrt()
+    """``(N, M)`` squared pixel distances of :func:`dg_plugin.graph.squared_pixel_distance`, the
+    self kNN's distance: broadcast ``Sub``, ``Mul`` and ``Add`` in ONNX, each rounding once as in
+    PyTorch and the native kernel, so the three give the same bits and order ties alike."""
+    return squared_pixel_distance(points0, points1)
 
 
 def dense_transformer_conv(conv: nn.Module, x: Tensor, sources: Tensor,

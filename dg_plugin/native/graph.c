@@ -1,0 +1,244 @@
+/* Graph formation in one pass over the candidates: no (N, M) matrix written, nothing sorted.
+ *
+ * dg_self_knn: for each target i of rows [begin, end), the k nearest of n points by the squared
+ * pixel distance (x_i - x_j)^2 + (y_i - y_j)^2, the target itself counting as +inf (as the
+ * reference's infinite diagonal), ordered by (distance, index).
+ *
+ * dg_cross_topk: over rows [begin, end) of a similarity S (n, m), each row's k_row largest
+ * (column indices) and, per column, the k_col largest of these rows (row indices), both ordered
+ * by (value descending, index ascending); dg_cross_merge joins the column lists of consecutive
+ * row ranges.
+ *
+ * Order rule, both kernels: candidates arrive by increasing index, so a candidate enters a full
+ * list only when strictly better than its last entry, and goes after the entries equal to it;
+ * this gives exactly the first k of a stable sort (= dg_plugin.graph.topk_indices). */
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+/* The distance must round as torch's and ONNX Runtime's separate Sub, Mul, Add do: a fused
+ * multiply-add (AVX-512/FMA under -march=native) would round dx*dx + dy*dy once, not twice,
+ * and change the order of near ties. */
+#if defined(__clang__)
+#pragma STDC FP_CONTRACT OFF
+#elif defined(__GNUC__)
+#pragma GCC optimize("fp-contract=off")
+#endif
+
+#define CHUNK 32    /* candidates tested at once (bits of a mask) */
+#define GROUPS 64   /* groups of the k-th bound (kth_smallest_bound); k <= GROUPS uses it */
+
+/* Insert (value, index) into a list sorted ascending, ``count`` entries of ``capacity``; called
+ * only when the list is not full or value beats the last entry. */
+static inline void insert_ascending(float *values, int64_t *indices, int64_t count,
+                                    int64_t capacity, float value, int64_t index) {
+    int64_t p = count < capacity ? count : capacity - 1;
+    while (p > 0 && values[p - 1] > value) {
+        values[p] = values[p - 1];
+        indices[p] = indices[p - 1];
+        --p;
+    }
+    values[p] = value;
+    indices[p] = index;
+}
+
+/* As insert_ascending for a list sorted descending. */
+static inline void insert_descending(float *values, int64_t *indices, int64_t count,
+                                     int64_t capacity, float value, int64_t index) {
+    int64_t p = count < capacity ? count : capacity - 1;
+    while (p > 0 && values[p - 1] < value) {
+        values[p] = values[p - 1];
+        indices[p] = indices[p - 1];
+        --p;
+    }
+    values[p] = value;
+    indices[p] = index;
+}
+
+/* A bound on the k-th smallest of values[0, n): cut them into segments of GROUPS values and take
+ * the elementwise minimum across the segments, the minima of GROUPS disjoint groups (the tail
+ * past the last whole segment is in none); the k-th smallest of these minima is at least the
+ * k-th smallest value (k distinct values lie at or below it), and typically barely above it, so
+ * the scan that follows inserts few more than k candidates. Picking it from GROUPS minima, not
+ * n values, is what saves the time. +inf when GROUPS < k or n < GROUPS.
+ * minima: (GROUPS) floats, list: (k) floats. */
+static float kth_smallest_bound(const float *values, int64_t n, int64_t k, float *minima,
+                                float *list) {
+    if (k > GROUPS || n < GROUPS) return INFINITY;
+    for (int64_t t = 0; t < GROUPS; ++t) minima[t] = values[t];
+    for (int64_t start = GROUPS; start + GROUPS <= n; start += GROUPS) {
+#pragma omp simd
+        for (int64_t t = 0; t < GROUPS; ++t)
+            minima[t] = values[start + t] < minima[t] ? values[start + t] : minima[t];
+    }
+    for (int64_t t = 0; t < GROUPS; ++t) {
+        if (t >= k && !(minima[t] < list[k - 1])) continue;
+        int64_t p = t < k ? t : k - 1;
+        while (p > 0 && list[p - 1] > minima[t]) {
+            list[p] = list[p - 1];
+            --p;
+        }
+        list[p] = minima[t];
+    }
+    return list[k - 1];
+}
+
+/* The indices of the k smallest of values[0, n) (NaN-free), ordered by (value, index), into
+ * indices (k); work: (GROUPS + 2 k) floats. */
+static void smallest_k(const float *values, int64_t n, int64_t k, int64_t *indices,
+                       float *work) {
+    const float bound = kth_smallest_bound(values, n, k, work, work + GROUPS);
+    float *list = work + GROUPS + k;
+    int64_t count = 0;
+    for (int64_t start = 0; start < n; start += CHUNK) {
+        uint32_t mask = 0;
+        if (start + CHUNK <= n) {
+#pragma omp simd reduction(| : mask)
+            for (int u = 0; u < CHUNK; ++u) mask |= (uint32_t)(values[start + u] <= bound) << u;
+        } else {
+            for (int u = 0; start + u < n; ++u)
+                mask |= (uint32_t)(values[start + u] <= bound) << u;
+        }
+        while (mask) {
+            const int64_t j = start + __builtin_ctz(mask);
+            mask &= mask - 1;
+            if (count < k || values[j] < list[k - 1]) {
+                insert_ascending(list, indices, count, k, values[j], j);
+                count += count < k;
+            }
+        }
+    }
+}
+
+/* distance (n): the squared distances of point i to all n points, the kernel's own (exported
+ * so that tests compare its bits with torch's and ONNX Runtime's). */
+void dg_squared_distance_row(const float *xs, const float *ys, int64_t n, int64_t i,
+                             float *distance) {
+    const float x = xs[i], y = ys[i];
+#pragma omp simd
+    for (int64_t j = 0; j < n; ++j) {
+        const float dx = x - xs[j], dy = y - ys[j];
+        const float squared_x = dx * dx, squared_y = dy * dy;
+        distance[j] = squared_x + squared_y;
+    }
+}
+
+/* xs, ys: (n,) coordinates (finite); out: (n, k) int64. Returns 1 unless 1 <= k <= n, 2 when
+ * out of memory. */
+int dg_self_knn(const float *xs, const float *ys, int64_t n, int64_t k, int64_t *out,
+                int64_t begin, int64_t end) {
+    if (k < 1 || k > n) return 1;
+    float *distance = malloc((size_t)(n + GROUPS + 2 * k) * sizeof(float));
+    if (!distance) return 2;
+    for (int64_t i = begin; i < end; ++i) {
+        dg_squared_distance_row(xs, ys, n, i, distance);
+        distance[i] = INFINITY;
+        smallest_k(distance, n, k, out + i * k, distance + n);
+    }
+    free(distance);
+    return 0;
+}
+
+/* The columns start + u of row[start, stop) (stop - start <= CHUNK = 32) that may enter their
+ * column's list (above its k_col-th so far) or are NaN, as bits u. */
+static inline uint32_t column_candidates(const float *row, const float *column_worst,
+                                         int64_t start, int64_t stop) {
+    const float *values = row + start, *worst = column_worst + start;
+    uint32_t mask = 0;
+    if (stop - start == CHUNK) {
+#pragma omp simd reduction(| : mask)
+        for (int u = 0; u < CHUNK; ++u)
+            mask |= (uint32_t)((values[u] > worst[u]) | (values[u] != values[u])) << u;
+    } else {
+        for (int u = 0; u < stop - start; ++u)
+            mask |= (uint32_t)((values[u] > worst[u]) | (values[u] != values[u])) << u;
+    }
+    return mask;
+}
+
+/* similarity: (n, m); row_out: (n, k_row) int64, 1 <= k_row <= m; column_values /
+ * column_indices: (m, k_col) of this row range (the first min(end - begin, k_col) entries of
+ * each column are filled), 1 <= k_col <= n. Returns 1 on bad sizes, 2 when out of memory, 3 when
+ * S holds a NaN (the caller then runs the reference: NaN order is torch's). */
+int dg_cross_topk(const float *similarity, int64_t n, int64_t m, int64_t k_row, int64_t k_col,
+                  int64_t *row_out, float *column_values, int64_t *column_indices,
+                  int64_t begin, int64_t end) {
+    if (k_row < 1 || k_row > m || k_col < 1 || k_col > n) return 1;
+    /* column_worst (m): each column's k_col-th so far; negated (m): the row as distances, so the
+     * row's top-k is smallest_k's (-v ascending, index = v descending, index). */
+    float *column_worst = malloc((size_t)(2 * m + GROUPS + 2 * k_row) * sizeof(float));
+    if (!column_worst) return 2;
+    float *negated = column_worst + m, *work = negated + m;
+    int status = 0;
+    for (int64_t i = begin; i < end && !status; ++i) {
+        const float *row = similarity + i * m;
+        const int64_t count = i - begin;
+        if (count < k_col) {
+            /* Every row enters the lists until they are full. */
+            for (int64_t j = 0; j < m; ++j) {
+                float *values = column_values + j * k_col;
+                if (row[j] != row[j]) status = 3;
+                insert_descending(values, column_indices + j * k_col, count, k_col, row[j], i);
+                if (count + 1 == k_col) column_worst[j] = values[k_col - 1];
+            }
+        } else {
+            for (int64_t start = 0; start < m; start += CHUNK) {
+                const int64_t stop = start + CHUNK < m ? start + CHUNK : m;
+                uint32_t mask = column_candidates(row, column_worst, start, stop);
+                while (mask) {
+                    const int64_t j = start + __builtin_ctz(mask);
+                    mask &= mask - 1;
+                    if (row[j] != row[j]) {
+                        status = 3;
+                        break;
+                    }
+                    float *values = column_values + j * k_col;
+                    insert_descending(values, column_indices + j * k_col, k_col, k_col, row[j],
+                                      i);
+                    column_worst[j] = values[k_col - 1];
+                }
+            }
+        }
+        if (status) break;
+#pragma omp simd
+        for (int64_t j = 0; j < m; ++j) negated[j] = -row[j];
+        smallest_k(negated, m, k_row, row_out + i * k_row, work);
+    }
+    free(column_worst);
+    return status;
+}
+
+/* Join, for columns [begin, end), the lists of ``ranges`` consecutive row ranges: values /
+ * indices (ranges, m, k_col), counts (ranges,) entries per column of each; out (m, k_col).
+ * Equal values keep the earlier range's entry first (lower row index). Returns 1 on bad sizes,
+ * 2 when out of memory. */
+int dg_cross_merge(const float *values, const int64_t *indices, const int64_t *counts,
+                   int64_t ranges, int64_t m, int64_t k_col, int64_t *out, int64_t begin,
+                   int64_t end) {
+    if (ranges < 1) return 1;
+    int64_t total = 0;
+    for (int64_t r = 0; r < ranges; ++r) total += counts[r];
+    if (total < k_col) return 1;
+    int64_t *position = malloc((size_t)ranges * sizeof(int64_t));
+    if (!position) return 2;
+    for (int64_t j = begin; j < end; ++j) {
+        for (int64_t r = 0; r < ranges; ++r) position[r] = 0;
+        for (int64_t slot = 0; slot < k_col; ++slot) {
+            int64_t best = -1;
+            float best_value = 0.0f;
+            for (int64_t r = 0; r < ranges; ++r) {
+                if (position[r] >= counts[r]) continue;
+                const float value = values[(r * m + j) * k_col + position[r]];
+                if (best < 0 || value > best_value) {
+                    best = r;
+                    best_value = value;
+                }
+            }
+            out[j * k_col + slot] = indices[(best * m + j) * k_col + position[best]];
+            ++position[best];
+        }
+    }
+    free(position);
+    return 0;
+}
