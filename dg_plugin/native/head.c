@@ -6,24 +6,48 @@
  *
  * then the mutual row/column argmax of out[:N, :M] (first index on ties) above a threshold.
  *
- * Pass 1 (dg_head_reduce, over row ranges): the row logsumexp, and per range a running column
- * (max, sum of exp(S - max)). A block of rows is read twice: once for its column maxima, once
- * for the exps, the second time from L2, so S leaves memory once for both logsumexps.
- * dg_head_columns merges the ranges' column partials. Pass 2 (dg_head_write, over row ranges)
- * writes out, the row argmax, and per range the column max / argmax; dg_head_finish merges the
- * ranges (lower range = lower rows wins ties) and keeps the mutual matches.
- *
- * Ranges must cover the rows in increasing order; the callers' buffers hold one partial per
- * range. Scores must be finite and below FLT_MAX / 4 (so 2 S and r + c cannot overflow) and the
- * logits must not be NaN; otherwise dg_head_reduce / dg_head_columns return 1 and the caller
- * runs the PyTorch path instead. */
+ * dg_head runs it in one OpenMP region (PyTorch's pool: parallel.h), each thread on its own
+ * consecutive row range, with a barrier between the steps:
+ *   1. reduce_rows: the row logsumexp, and per thread a running column (max, sum of
+ *      exp(S - max)). A block of rows is read twice, once for its column maxima and once for
+ *      the exps, the second time from L2, so S leaves memory once for both logsumexps.
+ *   2. over columns: merge the threads' column partials into c_j.
+ *   3. write_rows: out, the row argmax, and per thread the column max / argmax of log P.
+ *   4. over columns: merge the column argmax (a lower thread has lower rows and wins ties);
+ *      over rows: keep the mutual matches.
+ * Scores must be finite and below FLT_MAX / 4 (so 2 S and r + c cannot overflow) and the logits
+ * must not be NaN; otherwise dg_head returns 1 and the caller runs the PyTorch path. */
 
+#define _DEFAULT_SOURCE /* madvise under -std=c11 */
 #include <float.h>
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#include <stdlib.h>
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
-/* exp(x) for x <= 0, ~1-2 ulp on [-87.3, 0]; results below ~1e-38 (x < -87.5) flush to 0.
+#include "parallel.h"
+
+/* fmaf where the CPU has it (one rounding, one instruction); -std=c11 forbids the compiler to
+ * contract a * b + c itself. */
+#ifdef __FMA__
+#define MULADD(a, b, c) fmaf(a, b, c)
+#else
+#define MULADD(a, b, c) ((a) * (b) + (c))
+#endif
+
+/* GCC's default 256-bit vectors on AVX-512 CPUs halve the throughput of the exp-bound pass 1
+ * (measured 26 -> 20 ms at 4096 x 4096); the memory-bound pass 2 does not care. */
+#if defined(__AVX512F__) && defined(__GNUC__) && !defined(__clang__)
+#define WIDE_VECTORS __attribute__((target("prefer-vector-width=512")))
+#else
+#define WIDE_VECTORS
+#endif
+
+/* exp(x) for x <= 0, relative error below 8.3e-8 (< 1 ulp) on [-87, 0] with or without FMA
+ * (tests/test_native_head.py); results below ~1e-38 (x < -87.5) flush to 0.
  * Ours because glibc's expf is a call the compiler cannot vectorise without -ffast-math, and
  * the head evaluates two exps per element of S. Cody-Waite reduction x = k ln2 + r with ln2
  * split so k * LN2_HI is exact, Cephes' degree-6 polynomial for exp(r) on |r| <= ln2 / 2, and
@@ -40,15 +64,15 @@ static inline float exp_nonpositive(float x) {
     memcpy(&bits, &k, sizeof bits);
     k -= shifter;
     const int32_t exponent = bits - 0x4B400000;
-    float r = x - k * 0.693359375f;
-    r = r - k * -2.12194440e-4f;
+    float r = MULADD(k, -0.693359375f, x);
+    r = MULADD(k, 2.12194440e-4f, r);
     float p = 1.9875691500e-4f;
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    p = p * (r * r) + r + 1.0f;
+    p = MULADD(p, r, 1.3981999507e-3f);
+    p = MULADD(p, r, 8.3334519073e-3f);
+    p = MULADD(p, r, 4.1665795894e-2f);
+    p = MULADD(p, r, 1.6666665459e-1f);
+    p = MULADD(p, r, 5.0000001201e-1f);
+    p = MULADD(p, r * r, r) + 1.0f;
     const int32_t scale_bits = (exponent + 127) << 23;
     float scale;
     memcpy(&scale, &scale_bits, sizeof scale);
@@ -62,17 +86,35 @@ static inline float log_sigmoid(float z) {
     return (float)(fmin(x, 0.0) - log1p(exp(-fabs(x))));
 }
 
+/* Ask for transparent huge pages on the 2 MiB-aligned interior of a fresh buffer of `bytes`.
+ * The (N + 1, M + 1) output is new memory on every call, and its first-touch page faults cost
+ * about as much as pass 2 itself (27 ms of faults and kernel zeroing for 4096 x 4096 in 4 KiB
+ * pages, 16 ms in 2 MiB ones). Only a hint on memory the caller owns: where THP is off, or
+ * outside Linux, nothing changes. Smaller buffers hold too few huge pages to gain. */
+static void advise_huge_pages(void *buffer, int64_t bytes) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    const uintptr_t huge = (uintptr_t)2 << 20;
+    if (bytes < 4 * (int64_t)huge) return;
+    const uintptr_t start = ((uintptr_t)buffer + huge - 1) & ~(huge - 1);
+    const uintptr_t stop = ((uintptr_t)buffer + (uintptr_t)bytes) & ~(huge - 1);
+    if (stop > start) madvise((void *)start, stop - start, MADV_HUGEPAGE);
+#else
+    (void)buffer;
+    (void)bytes;
+#endif
+}
+
 /* The test hook for exp_nonpositive: y = exp(x) elementwise, x <= 0. */
-void dg_head_exp(const float *x, float *y, int64_t n) {
+WIDE_VECTORS void dg_head_exp(const float *x, float *y, int64_t n) {
 #pragma omp simd
     for (int64_t i = 0; i < n; ++i) y[i] = exp_nonpositive(x[i]);
 }
 
-/* Pass 1 over rows [begin, end): row_terms[i] = r_i; partial = this range's column running max
+/* Step 1 over rows [begin, end): row_terms[i] = r_i; partial = this thread's column running max
  * (m floats), column sum of exp(S - max) (m floats) and a block-max scratch (m floats).
  * Returns 1 when S holds a non-finite value or |S| > FLT_MAX / 4, or logits0 a NaN. */
-int dg_head_reduce(const float *scores, const float *logits0, float *row_terms, float *partial,
-                   int64_t m, int64_t begin, int64_t end) {
+WIDE_VECTORS static int reduce_rows(const float *scores, const float *logits0, float *row_terms,
+                                    float *partial, int64_t m, int64_t begin, int64_t end) {
     float *col_max = partial, *col_sum = partial + m, *block_max = partial + 2 * m;
     for (int64_t j = 0; j < m; ++j) {
         col_max[j] = -INFINITY;
@@ -109,13 +151,11 @@ int dg_head_reduce(const float *scores, const float *logits0, float *row_terms, 
             row_terms[i] = peak;  /* the row max until the sums below */
         }
         if (check != 0.0f) return 1;
-        if (last > first) {
 #pragma omp simd
-            for (int64_t j = 0; j < m; ++j) {
-                const float raised = block_max[j] > col_max[j] ? block_max[j] : col_max[j];
-                col_sum[j] *= exp_nonpositive(col_max[j] - raised);
-                col_max[j] = raised;
-            }
+        for (int64_t j = 0; j < m; ++j) {
+            const float raised = block_max[j] > col_max[j] ? block_max[j] : col_max[j];
+            col_sum[j] *= exp_nonpositive(col_max[j] - raised);
+            col_max[j] = raised;
         }
         for (int64_t i = first; i < last; ++i) {
             const float *row = scores + i * m;
@@ -134,34 +174,29 @@ int dg_head_reduce(const float *scores, const float *logits0, float *row_terms, 
     return 0;
 }
 
-/* Merge the ranges' column partials (ranges x 3m floats) into col_terms[j] = c_j. Returns 1
- * when logits1 holds a NaN. With no rows (n = 0) the sums are empty and c_j = +inf, as in
- * torch; nothing reads them then. */
-int dg_head_columns(const float *partials, int64_t ranges, const float *logits1,
-                    float *col_terms, int64_t m) {
-    for (int64_t j = 0; j < m; ++j) {
-        if (logits1[j] != logits1[j]) return 1;
-        float peak = -INFINITY;
-        for (int64_t t = 0; t < ranges; ++t) {
-            const float value = partials[t * 3 * m + j];
-            peak = value > peak ? value : peak;
-        }
-        float total = 0.0f;
-        for (int64_t t = 0; t < ranges; ++t) {
-            const float *partial = partials + t * 3 * m;
-            total += partial[j] == -INFINITY ? 0.0f : partial[m + j] * exp_nonpositive(partial[j] - peak);
-        }
-        col_terms[j] = log_sigmoid(logits1[j]) - (logf(total) + peak);
+/* Step 2 for column j: c_j from the threads' partials (threads x 3m floats). With no rows
+ * (n = 0) the sums are empty and c_j = +inf, as in torch; nothing reads it then. */
+static float column_term(const float *partials, int threads, float logit, int64_t m, int64_t j) {
+    float peak = -INFINITY;
+    for (int t = 0; t < threads; ++t) {
+        const float value = partials[t * 3 * m + j];
+        peak = value > peak ? value : peak;
     }
-    return 0;
+    float total = 0.0f;
+    for (int t = 0; t < threads; ++t) {
+        const float *partial = partials + t * 3 * m;
+        if (partial[j] != -INFINITY)  /* a thread without rows */
+            total += partial[m + j] * exp_nonpositive(partial[j] - peak);
+    }
+    return log_sigmoid(logit) - (logf(total) + peak);
 }
 
-/* Pass 2 over rows [begin, end): out rows, out[i, m], best1[i] = argmax_j out_ij (first on
- * ties), and this range's column max (col_best, m floats) and argmax (col_arg, m int32s; the
+/* Step 3 over rows [begin, end): out rows, out[i, m], best1[i] = argmax_j out_ij (first on
+ * ties), and this thread's column max (col_best, m floats) and argmax (col_arg, m int32s; the
  * lowest row on ties). */
-void dg_head_write(const float *scores, const float *logits0, const float *row_terms,
-                   const float *col_terms, float *out, int64_t *best1, float *col_best,
-                   int32_t *col_arg, int64_t m, int64_t begin, int64_t end) {
+static void write_rows(const float *scores, const float *logits0, const float *row_terms,
+                       const float *col_terms, float *out, int64_t *best1, float *col_best,
+                       int32_t *col_arg, int64_t m, int64_t begin, int64_t end) {
     for (int64_t j = 0; j < m; ++j) {
         col_best[j] = -INFINITY;
         col_arg[j] = (int32_t)begin;
@@ -205,42 +240,84 @@ void dg_head_write(const float *scores, const float *logits0, const float *row_t
     }
 }
 
-/* Merge the ranges' column argmax (ranges x m each, in row order), write the last row and the
- * corner of out, and the mutual matches with exp(out_ij) > threshold (float, as torch compares
- * a float32 tensor with a Python float). */
-void dg_head_finish(const float *logits1, float *col_best, int32_t *col_arg, int64_t ranges,
-                    float *out, const int64_t *best1, int64_t *matches0, int64_t *matches1,
-                    float *scores0, float *scores1, int64_t n, int64_t m, float threshold) {
-    for (int64_t t = 1; t < ranges; ++t) {
-        const float *best = col_best + t * m;
-        const int32_t *arg = col_arg + t * m;
+/* The whole head (file comment) on up to max_threads threads (<= 0: OpenMP's default).
+ * out (n + 1, m + 1); matches0, scores0 (n); matches1, scores1 (m): -1 and 0 where unmatched.
+ * A match needs exp(out_ij) > threshold in float, as torch compares a float32 tensor with a
+ * Python float. Returns 0; 1 for scores or logits the kernel does not take (file comment);
+ * 2 for N or M beyond int32; 3 when out of memory. */
+int dg_head(const float *scores, const float *logits0, const float *logits1, float threshold,
+            float *out, int64_t *matches0, int64_t *matches1, float *scores0, float *scores1,
+            int64_t n, int64_t m, int64_t max_threads) {
+    if (n >= INT32_MAX || m >= INT32_MAX) return 2;  /* col_arg is int32 */
+    const int threads = dg_threads(n, 64, max_threads);
+    /* Per thread: column partials (3m floats), column max of log P (m) and its row (m int32);
+     * shared: r (n), c (m), the row argmax (n int64). */
+    const size_t floats = (size_t)threads * 4 * (size_t)m + (size_t)n + (size_t)m;
+    float *work = malloc(floats * sizeof(float) + (size_t)threads * (size_t)m * sizeof(int32_t)
+                         + (size_t)n * sizeof(int64_t) + 64);
+    if (!work) return 3;
+    float *partials = work, *col_best = partials + (size_t)threads * 3 * m;
+    float *row_terms = col_best + (size_t)threads * m, *col_terms = row_terms + n;
+    int32_t *col_arg = (int32_t *)(col_terms + m);
+    int64_t *best1 = (int64_t *)(((uintptr_t)(col_arg + (size_t)threads * m) + 7) & ~(uintptr_t)7);
+    advise_huge_pages(out, (n + 1) * (m + 1) * (int64_t)sizeof(float));
+    int status = 0, team = 1;
+#pragma omp parallel num_threads(threads)
+    {
+        const int t = dg_thread();
+        int64_t begin, end;
+        dg_thread_rows(n, &begin, &end);
+        if (t == 0) team = omp_get_num_threads();
+        if (reduce_rows(scores, logits0, row_terms, partials + (size_t)t * 3 * m, m, begin, end)) {
+#pragma omp atomic write
+            status = 1;
+        }
+#pragma omp barrier
+#pragma omp for schedule(static)
         for (int64_t j = 0; j < m; ++j) {
-            if (best[j] > col_best[j]) {
-                col_best[j] = best[j];
-                col_arg[j] = arg[j];
+            if (logits1[j] != logits1[j]) {
+#pragma omp atomic write
+                status = 1;
+            }
+            col_terms[j] = column_term(partials, team, logits1[j], m, j);
+        }
+        int failed;
+#pragma omp atomic read
+        failed = status;
+        if (!failed) {
+            write_rows(scores, logits0, row_terms, col_terms, out, best1,
+                       col_best + (size_t)t * m, col_arg + (size_t)t * m, m, begin, end);
+#pragma omp barrier
+            float *last_row = out + n * (m + 1);
+#pragma omp for schedule(static)
+            for (int64_t j = 0; j < m; ++j) {
+                for (int u = 1; u < team; ++u) {
+                    if (col_best[(size_t)u * m + j] > col_best[j]) {
+                        col_best[j] = col_best[(size_t)u * m + j];
+                        col_arg[j] = col_arg[(size_t)u * m + j];
+                    }
+                }
+                last_row[j] = log_sigmoid(-logits1[j]);
+                matches1[j] = -1;
+                scores1[j] = 0.0f;
+            }
+#pragma omp for schedule(static)
+            for (int64_t i = 0; i < n; ++i) {
+                matches0[i] = -1;
+                scores0[i] = 0.0f;
+                const int64_t j = best1[i];
+                if (m == 0 || col_arg[j] != i) continue;
+                const float probability = expf(out[i * (m + 1) + j]);
+                if (probability > threshold) {
+                    /* Mutual pairs are one per column: no two rows write the same j. */
+                    matches0[i] = j;
+                    matches1[j] = (int64_t)i;
+                    scores0[i] = scores1[j] = probability;
+                }
             }
         }
     }
-    float *last_row = out + n * (m + 1);
-    for (int64_t j = 0; j < m; ++j) last_row[j] = log_sigmoid(-logits1[j]);
-    last_row[m] = 0.0f;
-    for (int64_t i = 0; i < n; ++i) {
-        matches0[i] = -1;
-        scores0[i] = 0.0f;
-    }
-    for (int64_t j = 0; j < m; ++j) {
-        matches1[j] = -1;
-        scores1[j] = 0.0f;
-    }
-    if (m == 0) return;
-    for (int64_t i = 0; i < n; ++i) {
-        const int64_t j = best1[i];
-        if (col_arg[j] != i) continue;
-        const float probability = expf(out[i * (m + 1) + j]);
-        if (probability > threshold) {
-            matches0[i] = j;
-            matches1[j] = i;
-            scores0[i] = scores1[j] = probability;
-        }
-    }
+    if (!status) out[n * (m + 1) + m] = 0.0f;
+    free(work);
+    return status;
 }

@@ -2,10 +2,10 @@
 
 ``log_assignment_matrix`` followed by ``mutual_matches`` in PyTorch passes over ``(N, M)``
 matrices about ten times (two logsumexps with their ``exp`` intermediates, a strided column
-reduction, the broadcast sum, two argmaxes). The kernel reads ``S`` twice and writes the
-output once: pass 1 takes both logsumexps (column ones as running per-range partials), pass 2
-writes ``log P`` together with its row argmax and per-range column argmax, and the mutual filter
-is ``O(N + M)`` on top.
+reduction, the broadcast sum, two argmaxes). The kernel reads ``S`` twice and writes the output
+once: pass 1 takes both logsumexps (the column ones as running per-thread partials), pass 2
+writes ``log P`` together with its row argmax and per-thread column argmax, and the mutual
+filter is ``O(N + M)`` on top. It runs on PyTorch's OpenMP threads (``native/parallel.h``).
 """
 
 from __future__ import annotations
@@ -45,9 +45,9 @@ def log_assignment_and_matches(scores: Tensor, logits0: Tensor, logits1: Tensor,
     Returns:
         The ``(N + 1, M + 1)`` log assignment and ``(matches0 (N,), matches1 (M,),
         matching_scores0 (N,), matching_scores1 (M,))``; None when the kernel cannot take these
-        inputs (disabled, not built, not CPU float32, under autograd, ``N`` or ``M`` beyond
-        int32, or ``scores`` holding NaN, inf or ``|S| > FLT_MAX / 4``, or NaN logits), so
-        that the caller runs the PyTorch functions.
+        inputs, so that the caller runs the PyTorch functions: disabled or not built, not CPU
+        float32, recording autograd, ``N`` or ``M`` beyond int32, out of memory, or ``scores``
+        holding NaN, inf or ``|S| > FLT_MAX / 4``, or NaN logits.
 
     Raises:
         ValueError: when the shapes of ``scores``, ``logits0`` and ``logits1`` disagree.
@@ -55,54 +55,22 @@ def log_assignment_and_matches(scores: Tensor, logits0: Tensor, logits1: Tensor,
     _check(scores, logits0, logits1)
     library = native.library("head")
     tensors = (scores, logits0, logits1)
-    if (library is None or any(t.dtype != torch.float32 for t in tensors)
-            or not native.usable(*(t.contiguous() for t in tensors))
-            or max(scores.shape) >= 2**31):
+    if library is None or any(t.dtype != torch.float32 or t.device.type != "cpu"
+                              for t in tensors):
         return None
     scores, logits0, logits1 = (t.contiguous() for t in tensors)
+    if not native.usable(scores, logits0, logits1):
+        return None
     n, m = scores.shape
-    row_terms, col_terms = scores.new_empty(n), scores.new_empty(m)
-    sizes = (ctypes.c_int64(m),)
-    pointers = [native.pointer(t) for t in (scores, logits0)]
-    partials: dict[int, Tensor] = {}
-    status: list[int] = []
-
-    def reduce(begin: int, end: int) -> None:
-        partials[begin] = partial = scores.new_empty(3 * m)
-        status.append(library.dg_head_reduce(*pointers, native.pointer(row_terms),
-                                             native.pointer(partial), *sizes,
-                                             ctypes.c_int64(begin), ctypes.c_int64(end)))
-
-    native.parallel_rows(n, reduce)
-    if any(status):
-        return None
-    stacked = torch.stack([partials[begin] for begin in sorted(partials)])
-    if library.dg_head_columns(native.pointer(stacked), ctypes.c_int64(stacked.shape[0]),
-                               native.pointer(logits1), native.pointer(col_terms), *sizes):
-        return None
-
     out = scores.new_empty(n + 1, m + 1)
-    best1 = torch.empty(n, dtype=torch.int64)
-    columns: dict[int, tuple[Tensor, Tensor]] = {}
-
-    def write(begin: int, end: int) -> None:
-        columns[begin] = best, arg = scores.new_empty(m), torch.empty(m, dtype=torch.int32)
-        library.dg_head_write(*pointers, native.pointer(row_terms), native.pointer(col_terms),
-                              native.pointer(out), native.pointer(best1), native.pointer(best),
-                              native.pointer(arg), *sizes, ctypes.c_int64(begin),
-                              ctypes.c_int64(end))
-
-    native.parallel_rows(n, write)
-    order = sorted(columns)
-    col_best = torch.stack([columns[begin][0] for begin in order])
-    col_arg = torch.stack([columns[begin][1] for begin in order])
     matches0, matches1 = torch.empty(n, dtype=torch.int64), torch.empty(m, dtype=torch.int64)
     scores0, scores1 = scores.new_empty(n), scores.new_empty(m)
-    library.dg_head_finish(native.pointer(logits1), native.pointer(col_best),
-                           native.pointer(col_arg), ctypes.c_int64(len(order)),
-                           native.pointer(out), native.pointer(best1),
-                           *(native.pointer(t) for t in (matches0, matches1, scores0, scores1)),
-                           ctypes.c_int64(n), ctypes.c_int64(m), ctypes.c_float(threshold))
+    status = library.dg_head(
+        *(native.pointer(t) for t in (scores, logits0, logits1)), ctypes.c_float(threshold),
+        *(native.pointer(t) for t in (out, matches0, matches1, scores0, scores1)),
+        ctypes.c_int64(n), ctypes.c_int64(m), native.threads())
+    if status:
+        return None  # inputs the kernel does not take (docstring), or out of memory
     return out, (matches0, matches1, scores0, scores1)
 
 
