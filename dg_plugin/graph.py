@@ -110,17 +110,11 @@ def _native_self_knn(points: Tensor, k: int) -> Tensor | None:
         return None
     n = points.shape[0]
     neighbours = torch.empty(n, k, dtype=torch.long)
-    status = []
-
-    def run(begin: int, end: int) -> None:
-        status.append(library.dg_self_knn(
-            native.pointer(xs), native.pointer(ys), ctypes.c_int64(n), ctypes.c_int64(k),
-            native.pointer(neighbours), ctypes.c_int64(begin), ctypes.c_int64(end)))
-
-    native.parallel_rows(n, run)
-    if 2 in status:
-        raise MemoryError(f"self kNN kernel: no memory for a row of {n} distances")
-    if any(status):
+    status = library.dg_self_knn(native.pointer(xs), native.pointer(ys), ctypes.c_int64(n),
+                                 ctypes.c_int64(k), native.pointer(neighbours), native.threads())
+    if status == 2:
+        raise MemoryError(f"self kNN kernel: no memory for rows of {n} distances")
+    if status:
         raise ValueError(f"self kNN kernel got k={k} for {n} keypoints")
     return neighbours
 
@@ -177,45 +171,17 @@ def _native_cross_topk(similarity: Tensor, k_row: int, k_col: int
         return None
     n, m = similarity.shape
     sources1 = torch.empty(n, k_row, dtype=torch.long)
-    # Every row range keeps its own column lists (no locks); merged in row-range order below.
-    ranges: list[tuple[int, Tensor, Tensor]] = []
-    status = []
-
-    def run(begin: int, end: int) -> None:
-        values, indices = torch.empty(m, k_col), torch.empty(m, k_col, dtype=torch.long)
-        ranges.append((begin, values, indices))
-        status.append(library.dg_cross_topk(
-            native.pointer(similarity), ctypes.c_int64(n), ctypes.c_int64(m),
-            ctypes.c_int64(k_row), ctypes.c_int64(k_col), native.pointer(sources1),
-            native.pointer(values), native.pointer(indices), ctypes.c_int64(begin),
-            ctypes.c_int64(end)))
-
-    native.parallel_rows(n, run)
-    if 3 in status:
-        return None
-    if 2 in status:
-        raise MemoryError(f"cross top-k kernel: no memory for rows of {m} similarities")
-    if any(status):
-        raise ValueError(f"cross top-k kernel got k={k_row}, {k_col} for a {n} x {m} similarity")
-    if len(ranges) == 1:
-        return sources1, ranges[0][2]
-    ranges.sort(key=lambda entry: entry[0])
-    bounds = [begin for begin, _, _ in ranges] + [n]
-    counts = torch.tensor([min(stop - begin, k_col) for begin, stop in zip(bounds, bounds[1:])])
-    values = torch.stack([entry[1] for entry in ranges])
-    indices = torch.stack([entry[2] for entry in ranges])
     sources0 = torch.empty(m, k_col, dtype=torch.long)
-    merge_status = []
-
-    def merge(begin: int, end: int) -> None:
-        merge_status.append(library.dg_cross_merge(
-            native.pointer(values), native.pointer(indices), native.pointer(counts),
-            ctypes.c_int64(len(ranges)), ctypes.c_int64(m), ctypes.c_int64(k_col),
-            native.pointer(sources0), ctypes.c_int64(begin), ctypes.c_int64(end)))
-
-    native.parallel_rows(m, merge)
-    if any(merge_status):
-        raise ValueError(f"cross top-k merge got {len(ranges)} row ranges for k={k_col}")
+    status = library.dg_cross_topk(native.pointer(similarity), ctypes.c_int64(n),
+                                   ctypes.c_int64(m), ctypes.c_int64(k_row), ctypes.c_int64(k_col),
+                                   native.pointer(sources1), native.pointer(sources0),
+                                   native.threads())
+    if status == 3:
+        return None
+    if status == 2:
+        raise MemoryError(f"cross top-k kernel: no memory for a {n} x {m} similarity")
+    if status:
+        raise ValueError(f"cross top-k kernel got k={k_row}, {k_col} for a {n} x {m} similarity")
     return sources1, sources0
 
 

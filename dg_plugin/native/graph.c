@@ -1,13 +1,13 @@
 /* Graph formation in one pass over the candidates: no (N, M) matrix written, nothing sorted.
  *
- * dg_self_knn: for each target i of rows [begin, end), the k nearest of n points by the squared
+ * dg_self_knn: for each target i, the k nearest of n points by the squared
  * pixel distance (x_i - x_j)^2 + (y_i - y_j)^2, the target itself counting as +inf (as the
  * reference's infinite diagonal), ordered by (distance, index).
  *
- * dg_cross_topk: over rows [begin, end) of a similarity S (n, m), each row's k_row largest
- * (column indices) and, per column, the k_col largest of these rows (row indices), both ordered
- * by (value descending, index ascending); dg_cross_merge joins the column lists of consecutive
- * row ranges.
+ * dg_cross_topk: over a similarity S (n, m), each row's k_row largest (column indices) and each
+ * column's k_col largest (row indices), both ordered by (value descending, index ascending), in
+ * one pass over S: threads take ranges of rows, each with its own column lists, joined per
+ * column at the end.
  *
  * Order rule, both kernels: candidates arrive by increasing index, so a candidate enters a full
  * list only when strictly better than its last entry, and goes after the entries equal to it;
@@ -16,6 +16,8 @@
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+
+#include "parallel.h"
 
 /* The distance must round as torch's and ONNX Runtime's separate Sub, Mul, Add do: a fused
  * multiply-add (AVX-512/FMA under -march=native) would round dx*dx + dy*dy once, not twice,
@@ -124,11 +126,8 @@ void dg_squared_distance_row(const float *xs, const float *ys, int64_t n, int64_
     }
 }
 
-/* xs, ys: (n,) coordinates (finite); out: (n, k) int64. Returns 1 unless 1 <= k <= n, 2 when
- * out of memory. */
-int dg_self_knn(const float *xs, const float *ys, int64_t n, int64_t k, int64_t *out,
-                int64_t begin, int64_t end) {
-    if (k < 1 || k > n) return 1;
+static int self_knn_rows(const float *xs, const float *ys, int64_t n, int64_t k, int64_t *out,
+                         int64_t begin, int64_t end) {
     float *distance = malloc((size_t)(n + GROUPS + 2 * k) * sizeof(float));
     if (!distance) return 2;
     for (int64_t i = begin; i < end; ++i) {
@@ -138,6 +137,22 @@ int dg_self_knn(const float *xs, const float *ys, int64_t n, int64_t k, int64_t 
     }
     free(distance);
     return 0;
+}
+
+/* xs, ys: (n,) coordinates (finite); out: (n, k) int64; rows over at most max_threads OpenMP
+ * threads (PyTorch's pool: see native/__init__.py). Returns 1 unless 1 <= k <= n, 2 when out of
+ * memory. */
+int dg_self_knn(const float *xs, const float *ys, int64_t n, int64_t k, int64_t *out,
+                int64_t max_threads) {
+    if (k < 1 || k > n) return 1;
+    int status = 0;
+#pragma omp parallel num_threads(dg_threads(n, 64, max_threads)) reduction(| : status)
+    {
+        int64_t begin, end;
+        dg_thread_rows(n, &begin, &end);
+        status |= self_knn_rows(xs, ys, n, k, out, begin, end);
+    }
+    return status;
 }
 
 /* The columns start + u of row[start, stop) (stop - start <= CHUNK = 32) that may enter their
@@ -157,14 +172,12 @@ static inline uint32_t column_candidates(const float *row, const float *column_w
     return mask;
 }
 
-/* similarity: (n, m); row_out: (n, k_row) int64, 1 <= k_row <= m; column_values /
- * column_indices: (m, k_col) of this row range (the first min(end - begin, k_col) entries of
- * each column are filled), 1 <= k_col <= n. Returns 1 on bad sizes, 2 when out of memory, 3 when
- * S holds a NaN (the caller then runs the reference: NaN order is torch's). */
-int dg_cross_topk(const float *similarity, int64_t n, int64_t m, int64_t k_row, int64_t k_col,
-                  int64_t *row_out, float *column_values, int64_t *column_indices,
-                  int64_t begin, int64_t end) {
-    if (k_row < 1 || k_row > m || k_col < 1 || k_col > n) return 1;
+/* Rows [begin, end) of similarity (n, m): row_out (n, k_row) int64, and per column the best
+ * min(end - begin, k_col) of these rows in column_values / column_indices (m, k_col). Returns
+ * 2 when out of memory, 3 when a NaN is seen. */
+static int cross_topk_rows(const float *similarity, int64_t m, int64_t k_row, int64_t k_col,
+                           int64_t *row_out, float *column_values, int64_t *column_indices,
+                           int64_t begin, int64_t end) {
     /* column_worst (m): each column's k_col-th so far; negated (m): the row as distances, so the
      * row's top-k is smallest_k's (-v ascending, index = v descending, index). */
     float *column_worst = malloc((size_t)(2 * m + GROUPS + 2 * k_row) * sizeof(float));
@@ -183,7 +196,7 @@ int dg_cross_topk(const float *similarity, int64_t n, int64_t m, int64_t k_row, 
                 if (count + 1 == k_col) column_worst[j] = values[k_col - 1];
             }
         } else {
-            for (int64_t start = 0; start < m; start += CHUNK) {
+            for (int64_t start = 0; start < m && !status; start += CHUNK) {
                 const int64_t stop = start + CHUNK < m ? start + CHUNK : m;
                 uint32_t mask = column_candidates(row, column_worst, start, stop);
                 while (mask) {
@@ -209,36 +222,74 @@ int dg_cross_topk(const float *similarity, int64_t n, int64_t m, int64_t k_row, 
     return status;
 }
 
-/* Join, for columns [begin, end), the lists of ``ranges`` consecutive row ranges: values /
- * indices (ranges, m, k_col), counts (ranges,) entries per column of each; out (m, k_col).
- * Equal values keep the earlier range's entry first (lower row index). Returns 1 on bad sizes,
- * 2 when out of memory. */
-int dg_cross_merge(const float *values, const int64_t *indices, const int64_t *counts,
-                   int64_t ranges, int64_t m, int64_t k_col, int64_t *out, int64_t begin,
-                   int64_t end) {
-    if (ranges < 1) return 1;
-    int64_t total = 0;
-    for (int64_t r = 0; r < ranges; ++r) total += counts[r];
-    if (total < k_col) return 1;
-    int64_t *position = malloc((size_t)ranges * sizeof(int64_t));
-    if (!position) return 2;
-    for (int64_t j = begin; j < end; ++j) {
-        for (int64_t r = 0; r < ranges; ++r) position[r] = 0;
-        for (int64_t slot = 0; slot < k_col; ++slot) {
-            int64_t best = -1;
-            float best_value = 0.0f;
-            for (int64_t r = 0; r < ranges; ++r) {
-                if (position[r] >= counts[r]) continue;
-                const float value = values[(r * m + j) * k_col + position[r]];
-                if (best < 0 || value > best_value) {
-                    best = r;
-                    best_value = value;
-                }
+/* Column j's best k_col of the lists of ``ranges`` consecutive row ranges (values / indices
+ * (ranges, m, k_col), counts[r] entries each) into out (k_col); equal values keep the earlier
+ * range's entry first (its rows are lower). position: (ranges) scratch. */
+static void merge_column(const float *values, const int64_t *indices, const int64_t *counts,
+                         int64_t ranges, int64_t m, int64_t k_col, int64_t j, int64_t *out,
+                         int64_t *position) {
+    for (int64_t r = 0; r < ranges; ++r) position[r] = 0;
+    for (int64_t slot = 0; slot < k_col; ++slot) {
+        int64_t best = -1;
+        float best_value = 0.0f;
+        for (int64_t r = 0; r < ranges; ++r) {
+            if (position[r] >= counts[r]) continue;
+            const float value = values[(r * m + j) * k_col + position[r]];
+            if (best < 0 || value > best_value) {
+                best = r;
+                best_value = value;
             }
-            out[j * k_col + slot] = indices[(best * m + j) * k_col + position[best]];
-            ++position[best];
+        }
+        out[slot] = indices[(best * m + j) * k_col + position[best]];
+        ++position[best];
+    }
+}
+
+/* similarity: (n, m) NaN-free; row_out: (n, k_row) int64, 1 <= k_row <= m; column_out:
+ * (m, k_col) int64, 1 <= k_col <= n. Each of at most max_threads OpenMP threads takes a range of
+ * rows with its own column lists (no locks), merged per column afterwards. Returns 1 on bad
+ * sizes, 2 when out of memory, 3 when similarity holds a NaN (the caller then runs the
+ * reference: NaN order is torch's). */
+int dg_cross_topk(const float *similarity, int64_t n, int64_t m, int64_t k_row, int64_t k_col,
+                  int64_t *row_out, int64_t *column_out, int64_t max_threads) {
+    if (k_row < 1 || k_row > m || k_col < 1 || k_col > n) return 1;
+    const int64_t ranges = dg_threads(n, 64, max_threads), size = m * k_col;
+    float *values = malloc((size_t)(ranges * size) * sizeof(float));
+    int64_t *indices = malloc((size_t)(ranges * size + ranges) * sizeof(int64_t));
+    if (!values || !indices) {
+        free(values);
+        free(indices);
+        return 2;
+    }
+    int64_t *counts = indices + ranges * size;
+    int64_t team = 1; /* OpenMP may run fewer threads than asked: the ranges that ran */
+    int status = 0;
+#pragma omp parallel num_threads((int)ranges) reduction(| : status)
+    {
+        int64_t begin, end;
+        dg_thread_rows(n, &begin, &end);
+        const int64_t r = dg_thread();
+        if (r == 0) team = omp_get_num_threads();
+        counts[r] = end - begin < k_col ? end - begin : k_col;
+        status |= cross_topk_rows(similarity, m, k_row, k_col, row_out, values + r * size,
+                                  indices + r * size, begin, end);
+    }
+    const int merge_threads = dg_threads(m, 256, max_threads);
+    int64_t *position = status ? NULL : malloc((size_t)(merge_threads * team) * sizeof(int64_t));
+    if (!status && !position) status = 2;
+    if (!status) {
+#pragma omp parallel num_threads(merge_threads)
+        {
+            int64_t begin, end;
+            dg_thread_rows(m, &begin, &end);
+            int64_t *own = position + dg_thread() * team;
+            for (int64_t j = begin; j < end; ++j)
+                merge_column(values, indices, counts, team, m, k_col, j, column_out + j * k_col,
+                             own);
         }
     }
     free(position);
-    return 0;
+    free(values);
+    free(indices);
+    return status;
 }
