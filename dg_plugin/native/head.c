@@ -30,16 +30,16 @@
 
 #include "parallel.h"
 
-/* fmaf where the CPU has it (one rounding, one instruction); -std=c11 forbids the compiler to
- * contract a * b + c itself. */
+/* fmaf where the CPU has it (one rounding, one instruction); under -std=c11 GCC does not
+ * contract a * b + c by itself. */
 #ifdef __FMA__
 #define MULADD(a, b, c) fmaf(a, b, c)
 #else
 #define MULADD(a, b, c) ((a) * (b) + (c))
 #endif
 
-/* GCC's default 256-bit vectors on AVX-512 CPUs halve the throughput of the exp-bound pass 1
- * (measured 26 -> 20 ms at 4096 x 4096); the memory-bound pass 2 does not care. */
+/* GCC's default 256-bit vectors on AVX-512 CPUs halve the throughput of the exp-bound step 1
+ * (one thread, 4096 x 4096: 26 -> 20 ms); the memory-bound step 3 does not gain. */
 #if defined(__AVX512F__) && defined(__GNUC__) && !defined(__clang__)
 #define WIDE_VECTORS __attribute__((target("prefer-vector-width=512")))
 #else
@@ -50,8 +50,8 @@
  * (tests/test_native_head.py); results below ~1e-38 (x < -87.5) flush to 0.
  * Ours because glibc's expf is a call the compiler cannot vectorise without -ffast-math, and
  * the head evaluates two exps per element of S. Cody-Waite reduction x = k ln2 + r with ln2
- * split so k * LN2_HI is exact, Cephes' degree-6 polynomial for exp(r) on |r| <= ln2 / 2, and
- * 2^k assembled from its exponent bits. Every exp here sums into a total that holds exp(0) = 1
+ * split as Cephes does (0.693359375 has 9 bits, so k times it is exact, plus a correction),
+ * Cephes' expf polynomial 1 + r + r^2 P5(r) on |r| <= ln2 / 2, and 2^k from exponent bits. Every exp here sums into a total that holds exp(0) = 1
  * (the maximum's own term), so flushed terms below 1e-38 cannot change it. */
 static inline float exp_nonpositive(float x) {
     const float lowest = -87.5f;
@@ -88,9 +88,10 @@ static inline float log_sigmoid(float z) {
 
 /* Ask for transparent huge pages on the 2 MiB-aligned interior of a fresh buffer of `bytes`.
  * The (N + 1, M + 1) output is new memory on every call, and its first-touch page faults cost
- * about as much as pass 2 itself (27 ms of faults and kernel zeroing for 4096 x 4096 in 4 KiB
- * pages, 16 ms in 2 MiB ones). Only a hint on memory the caller owns: where THP is off, or
- * outside Linux, nothing changes. Smaller buffers hold too few huge pages to gain. */
+ * about as much as step 3 itself (a fresh 4097 x 4097 float buffer: 29 ms to touch in 4 KiB
+ * pages, 16 ms in 2 MiB ones; after the GEMM the head took 57 instead of 70 ms). Only a hint on
+ * memory the caller owns: where THP is off ("never"), or outside Linux, nothing changes.
+ * Buffers under 8 MiB hold too few huge pages to gain. */
 static void advise_huge_pages(void *buffer, int64_t bytes) {
 #if defined(__linux__) && defined(MADV_HUGEPAGE)
     const uintptr_t huge = (uintptr_t)2 << 20;
