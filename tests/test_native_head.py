@@ -50,13 +50,6 @@ def test_matches_torch_functions_on_random_scores(n, m):
     assert n == 1 or (result[1][0] >= 0).any()  # the comparison covers kept matches
 
 
-def test_matches_torch_on_a_large_output():
-    """An output of 8.8 MB, for which the kernel asks for huge pages."""
-    scores, logits0, logits1 = random_inputs(1100, 2000, scale=5.0, seed=1)
-    assert_same(log_assignment_and_matches(scores, logits0, logits1, 0.1),
-                reference(scores, logits0, logits1, 0.1))
-
-
 def test_large_scores_and_saturated_logits_match_torch():
     """|S| ~ 80 makes most exp terms underflow; logits of +-50 saturate the sigmoids."""
     scores, _, _ = random_inputs(257, 600, scale=80.0, seed=2)

@@ -18,15 +18,11 @@
  * Scores must be finite and below FLT_MAX / 4 (so 2 S and r + c cannot overflow) and the logits
  * must not be NaN; otherwise dg_head returns 1 and the caller runs the PyTorch path. */
 
-#define _DEFAULT_SOURCE /* madvise under -std=c11 */
 #include <float.h>
 #include <math.h>
 #include <stdint.h>
-#include <string.h>
 #include <stdlib.h>
-#if defined(__linux__)
-#include <sys/mman.h>
-#endif
+#include <string.h>
 
 #include "parallel.h"
 
@@ -84,25 +80,6 @@ static inline float exp_nonpositive(float x) {
 static inline float log_sigmoid(float z) {
     const double x = z;
     return (float)(fmin(x, 0.0) - log1p(exp(-fabs(x))));
-}
-
-/* Ask for transparent huge pages on the 2 MiB-aligned interior of a fresh buffer of `bytes`.
- * The (N + 1, M + 1) output is new memory on every call, and its first-touch page faults cost
- * about as much as step 3 itself (a fresh 4097 x 4097 float buffer: 29 ms to touch in 4 KiB
- * pages, 16 ms in 2 MiB ones; after the GEMM the head took 57 instead of 70 ms). Only a hint on
- * memory the caller owns: where THP is off ("never"), or outside Linux, nothing changes.
- * Buffers under 8 MiB hold too few huge pages to gain. */
-static void advise_huge_pages(void *buffer, int64_t bytes) {
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-    const uintptr_t huge = (uintptr_t)2 << 20;
-    if (bytes < 4 * (int64_t)huge) return;
-    const uintptr_t start = ((uintptr_t)buffer + huge - 1) & ~(huge - 1);
-    const uintptr_t stop = ((uintptr_t)buffer + (uintptr_t)bytes) & ~(huge - 1);
-    if (stop > start) madvise((void *)start, stop - start, MADV_HUGEPAGE);
-#else
-    (void)buffer;
-    (void)bytes;
-#endif
 }
 
 /* The test hook for exp_nonpositive: y = exp(x) elementwise, x <= 0. */
@@ -261,7 +238,6 @@ int dg_head(const float *scores, const float *logits0, const float *logits1, flo
     float *row_terms = col_best + (size_t)threads * m, *col_terms = row_terms + n;
     int32_t *col_arg = (int32_t *)(col_terms + m);
     int64_t *best1 = (int64_t *)(((uintptr_t)(col_arg + (size_t)threads * m) + 7) & ~(uintptr_t)7);
-    advise_huge_pages(out, (n + 1) * (m + 1) * (int64_t)sizeof(float));
     int status = 0, team = 1;
 #pragma omp parallel num_threads(threads)
     {
