@@ -40,6 +40,7 @@ from dg_plugin.graph import (cross_topk_edges, mutual_nearest_matches,
                              self_knn_edges, to_node_edges)
 from dg_plugin.losses import batch_nll_loss
 from dg_plugin.models import sparse_attention
+from dg_plugin.native import head as native_head
 from dg_plugin.models.base import Matcher, check_heads, check_pair_inputs, input_projection
 
 EDGE_DIM = 5
@@ -126,13 +127,34 @@ class AssignmentHead(nn.Module):
         self.matchability = nn.Linear(dim, 1)
         self.scale = 1.0 / math.sqrt(dim)
 
+    def scores(self, nodes0: Tensor, nodes1: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``nodes0 (N, d)``, ``nodes1 (M, d)`` -> similarity ``S (N, M)`` and the
+        matchability logits ``(N,)``, ``(M,)``."""
+        # scale folded into one (N, d) operand: one pass less over the (N, M) product
+        scores = (self.projection(nodes0) * self.scale) @ self.projection(nodes1).T
+        logits0 = self.matchability(nodes0).squeeze(-1)
+        logits1 = self.matchability(nodes1).squeeze(-1)
+        return scores, logits0, logits1
+
     def forward(self, nodes0: Tensor, nodes1: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``nodes0 (N, d)``, ``nodes1 (M, d)`` -> log assignment ``(N+1, M+1)`` and the
         matchability logits ``(N,)``, ``(M,)``."""
-        scores = self.projection(nodes0) @ self.projection(nodes1).T * self.scale
-        logits0 = self.matchability(nodes0).squeeze(-1)
-        logits1 = self.matchability(nodes1).squeeze(-1)
+        scores, logits0, logits1 = self.scores(nodes0, nodes1)
         return log_assignment_matrix(scores, logits0, logits1), logits0, logits1
+
+    def match(self, nodes0: Tensor, nodes1: Tensor, threshold: float
+              ) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor, Tensor, Tensor]]:
+        """:meth:`forward` and :func:`mutual_matches` of its ``P`` at ``threshold``: the log
+        assignment, both logits and ``(matches0, matches1, scores0, scores1)``. Without
+        autograd on the CPU the native kernel (:mod:`dg_plugin.native.head`) does both in two
+        passes over ``S``."""
+        scores, logits0, logits1 = self.scores(nodes0, nodes1)
+        fused = native_head.log_assignment_and_matches(scores, logits0, logits1, threshold)
+        if fused is not None:
+            return fused[0], logits0, logits1, fused[1]
+        log_assignment = log_assignment_matrix(scores, logits0, logits1)
+        return (log_assignment, logits0, logits1,
+                mutual_matches(log_assignment[:-1, :-1], threshold))
 
 
 class DynamicGlue(Matcher):
@@ -390,8 +412,8 @@ class DynamicGlue(Matcher):
         log_assignment = []
         for pair0, pair1 in zip(slices0, slices1):
             with record_function("dynamicglue.head"):
-                pair_assignment, logits0, logits1 = self.head(nodes0[pair0], nodes1[pair1])
-                matches = mutual_matches(pair_assignment[:-1, :-1], self.filter_threshold)
+                pair_assignment, logits0, logits1, matches = self.head.match(
+                    nodes0[pair0], nodes1[pair1], self.filter_threshold)
             log_assignment.append(pair_assignment)
             for key, value in zip(("matches0", "matches1", "matching_scores0",
                                    "matching_scores1"), matches):
