@@ -278,14 +278,15 @@ def test_native_cross_edges_and_argmaxes_equal_reference_on_a_batch(four_threads
         assert all(torch.equal(a, b) for a, b in zip(matches, matches_ref))
 
 
-def test_cross_edges_fall_back_on_nan_float64_and_autograd():
+@pytest.mark.parametrize("nan_at", [(5, 7), (60, 79)])  # while the lists fill, and after
+def test_cross_edges_fall_back_on_nan_float64_and_autograd(nan_at):
     generator = torch.Generator().manual_seed(15)
     descriptors0, descriptors1 = torch.randn(90, 8, generator=generator), torch.randn(
         80, 8, generator=generator)
     similarity = graph.descriptor_similarity(descriptors0, descriptors1)
-    similarity[5, 7] = float("nan")
-    assert graph._native_cross_topk(similarity, 10, 10) is None  # NaN order is torch's
     assert graph._native_cross_topk(similarity.double(), 10, 10) is None
+    similarity[nan_at] = float("nan")
+    assert graph._native_cross_topk(similarity, 10, 10) is None  # NaN order is torch's
     ptr0, ptr1 = _ptr([90]), _ptr([80])
     with native.disabled():
         expected = cross_topk_edges(descriptors0, descriptors1, ptr0, ptr1, 10)

@@ -6,8 +6,8 @@
  *
  * dg_cross_topk: over a similarity S (n, m), each row's k_row largest (column indices) and each
  * column's k_col largest (row indices), both ordered by (value descending, index ascending), in
- * one pass over S: threads take ranges of rows, each with its own column lists, joined per
- * column at the end.
+ * one pass over S: threads take ranges of columns, each row's lists of the ranges are joined at
+ * the end.
  *
  * Order rule, both kernels: candidates arrive by increasing index, so a candidate enters a full
  * list only when strictly better than its last entry, and goes after the entries equal to it;
@@ -86,12 +86,11 @@ static float kth_smallest_bound(const float *values, int64_t n, int64_t k, float
     return list[k - 1];
 }
 
-/* The indices of the k smallest of values[0, n) (NaN-free), ordered by (value, index), into
- * indices (k); work: (GROUPS + 2 k) floats. */
-static void smallest_k(const float *values, int64_t n, int64_t k, int64_t *indices,
+/* The k smallest of values[0, n) (NaN-free), ordered by (value, index): indices (k) and list
+ * (k) their values; work: (GROUPS + k) floats. */
+static void smallest_k(const float *values, int64_t n, int64_t k, int64_t *indices, float *list,
                        float *work) {
     const float bound = kth_smallest_bound(values, n, k, work, work + GROUPS);
-    float *list = work + GROUPS + k;
     int64_t count = 0;
     for (int64_t start = 0; start < n; start += CHUNK) {
         uint32_t mask = 0;
@@ -133,7 +132,7 @@ static int self_knn_rows(const float *xs, const float *ys, int64_t n, int64_t k,
     for (int64_t i = begin; i < end; ++i) {
         dg_squared_distance_row(xs, ys, n, i, distance);
         distance[i] = INFINITY;
-        smallest_k(distance, n, k, out + i * k, distance + n);
+        smallest_k(distance, n, k, out + i * k, distance + n, distance + n + k);
     }
     free(distance);
     return 0;
@@ -172,32 +171,37 @@ static inline uint32_t column_candidates(const float *row, const float *column_w
     return mask;
 }
 
-/* Rows [begin, end) of similarity (n, m): row_out (n, k_row) int64, and per column the best
- * min(end - begin, k_col) of these rows in column_values / column_indices (m, k_col). Returns
- * 2 when out of memory, 3 when a NaN is seen. */
-static int cross_topk_rows(const float *similarity, int64_t m, int64_t k_row, int64_t k_col,
-                           int64_t *row_out, float *column_values, int64_t *column_indices,
-                           int64_t begin, int64_t end) {
-    /* column_worst (m): each column's k_col-th so far; negated (m): the row as distances, so the
-     * row's top-k is smallest_k's (-v ascending, index = v descending, index). */
-    float *column_worst = malloc((size_t)(2 * m + GROUPS + 2 * k_row) * sizeof(float));
-    if (!column_worst) return 2;
-    float *negated = column_worst + m, *work = negated + m;
+/* Columns [begin, end) of similarity (n, m) over all rows: their column lists, written to
+ * column_out (m, k_col), and for each row the best min(k_row, end - begin) of its segment into
+ * row_values / row_indices (n, k_row) of this range. Returns 2 when out of memory, 3 when a NaN
+ * is seen. */
+static int cross_topk_columns(const float *similarity, int64_t n, int64_t m, int64_t k_row,
+                              int64_t k_col, int64_t *column_out, float *row_values,
+                              int64_t *row_indices, int64_t begin, int64_t end) {
+    const int64_t width = end - begin, k_segment = k_row < width ? k_row : width;
+    /* column_values (width, k_col) with column_worst (width) each column's k_col-th so far;
+     * negated (width): the row segment as distances, so its top-k is smallest_k's
+     * (-v ascending, index = v descending, index). */
+    float *column_values = malloc((size_t)(width * (k_col + 2) + GROUPS + 2 * k_segment)
+                                  * sizeof(float));
+    if (!column_values) return 2;
+    float *column_worst = column_values + width * k_col, *negated = column_worst + width;
+    float *list = negated + width, *work = list + k_segment;
+    int64_t *column_indices = column_out + begin * k_col;
     int status = 0;
-    for (int64_t i = begin; i < end && !status; ++i) {
-        const float *row = similarity + i * m;
-        const int64_t count = i - begin;
-        if (count < k_col) {
+    for (int64_t i = 0; i < n && !status; ++i) {
+        const float *row = similarity + i * m + begin;
+        if (i < k_col) {
             /* Every row enters the lists until they are full. */
-            for (int64_t j = 0; j < m; ++j) {
+            for (int64_t j = 0; j < width; ++j) {
                 float *values = column_values + j * k_col;
                 if (row[j] != row[j]) status = 3;
-                insert_descending(values, column_indices + j * k_col, count, k_col, row[j], i);
-                if (count + 1 == k_col) column_worst[j] = values[k_col - 1];
+                insert_descending(values, column_indices + j * k_col, i, k_col, row[j], i);
+                if (i + 1 == k_col) column_worst[j] = values[k_col - 1];
             }
         } else {
-            for (int64_t start = 0; start < m && !status; start += CHUNK) {
-                const int64_t stop = start + CHUNK < m ? start + CHUNK : m;
+            for (int64_t start = 0; start < width && !status; start += CHUNK) {
+                const int64_t stop = start + CHUNK < width ? start + CHUNK : width;
                 uint32_t mask = column_candidates(row, column_worst, start, stop);
                 while (mask) {
                     const int64_t j = start + __builtin_ctz(mask);
@@ -215,45 +219,53 @@ static int cross_topk_rows(const float *similarity, int64_t m, int64_t k_row, in
         }
         if (status) break;
 #pragma omp simd
-        for (int64_t j = 0; j < m; ++j) negated[j] = -row[j];
-        smallest_k(negated, m, k_row, row_out + i * k_row, work);
+        for (int64_t j = 0; j < width; ++j) negated[j] = -row[j];
+        int64_t *indices = row_indices + i * k_row;
+        smallest_k(negated, width, k_segment, indices, list, work);
+        for (int64_t slot = 0; slot < k_segment; ++slot) {
+            indices[slot] += begin;
+            row_values[i * k_row + slot] = -list[slot];
+        }
     }
-    free(column_worst);
+    free(column_values);
     return status;
 }
 
-/* Column j's best k_col of the lists of ``ranges`` consecutive row ranges (values / indices
- * (ranges, m, k_col), counts[r] entries each) into out (k_col); equal values keep the earlier
- * range's entry first (its rows are lower). position: (ranges) scratch. */
-static void merge_column(const float *values, const int64_t *indices, const int64_t *counts,
-                         int64_t ranges, int64_t m, int64_t k_col, int64_t j, int64_t *out,
-                         int64_t *position) {
+/* Row i's best k_row of the lists of ``ranges`` consecutive column ranges (values / indices
+ * (ranges, n, k_row), counts[r] entries each, descending) into out (k_row); equal values keep
+ * the earlier range's entry first (its columns are lower). position: (ranges) scratch. */
+static void merge_row(const float *values, const int64_t *indices, const int64_t *counts,
+                      int64_t ranges, int64_t n, int64_t k_row, int64_t i, int64_t *out,
+                      int64_t *position) {
     for (int64_t r = 0; r < ranges; ++r) position[r] = 0;
-    for (int64_t slot = 0; slot < k_col; ++slot) {
+    for (int64_t slot = 0; slot < k_row; ++slot) {
         int64_t best = -1;
         float best_value = 0.0f;
         for (int64_t r = 0; r < ranges; ++r) {
             if (position[r] >= counts[r]) continue;
-            const float value = values[(r * m + j) * k_col + position[r]];
+            const float value = values[(r * n + i) * k_row + position[r]];
             if (best < 0 || value > best_value) {
                 best = r;
                 best_value = value;
             }
         }
-        out[slot] = indices[(best * m + j) * k_col + position[best]];
+        out[slot] = indices[(best * n + i) * k_row + position[best]];
         ++position[best];
     }
 }
 
-/* similarity: (n, m) NaN-free; row_out: (n, k_row) int64, 1 <= k_row <= m; column_out:
- * (m, k_col) int64, 1 <= k_col <= n. Each of at most max_threads OpenMP threads takes a range of
- * rows with its own column lists (no locks), merged per column afterwards. Returns 1 on bad
- * sizes, 2 when out of memory, 3 when similarity holds a NaN (the caller then runs the
- * reference: NaN order is torch's). */
+/* similarity: (n, m); row_out: (n, k_row) int64, 1 <= k_row <= m; column_out: (m, k_col)
+ * int64, 1 <= k_col <= n. Each of at most max_threads OpenMP threads takes a range of columns
+ * over all rows: its columns' lists are complete (each sees every row once, in order), and the
+ * rows' lists of the ranges are merged afterwards, which is cheap because a row segment's top-k
+ * needs few insertions (kth_smallest_bound), unlike a column's, whose bound only rises row by
+ * row: split by rows, every range would pay that rise again (1.5x the insertions on 2 threads).
+ * Returns 1 on bad sizes, 2 when out of memory, 3 when similarity holds a NaN (the caller then
+ * runs the reference: NaN order is torch's). */
 int dg_cross_topk(const float *similarity, int64_t n, int64_t m, int64_t k_row, int64_t k_col,
                   int64_t *row_out, int64_t *column_out, int64_t max_threads) {
     if (k_row < 1 || k_row > m || k_col < 1 || k_col > n) return 1;
-    const int64_t ranges = dg_threads(n, 64, max_threads), size = m * k_col;
+    const int64_t ranges = dg_threads(m, 64, max_threads), size = n * k_row;
     float *values = malloc((size_t)(ranges * size) * sizeof(float));
     int64_t *indices = malloc((size_t)(ranges * size + ranges) * sizeof(int64_t));
     if (!values || !indices) {
@@ -267,25 +279,25 @@ int dg_cross_topk(const float *similarity, int64_t n, int64_t m, int64_t k_row, 
 #pragma omp parallel num_threads((int)ranges) reduction(| : status)
     {
         int64_t begin, end;
-        dg_thread_rows(n, &begin, &end);
+        dg_thread_rows(m, &begin, &end);
         const int64_t r = dg_thread();
         if (r == 0) team = omp_get_num_threads();
-        counts[r] = end - begin < k_col ? end - begin : k_col;
-        status |= cross_topk_rows(similarity, m, k_row, k_col, row_out, values + r * size,
-                                  indices + r * size, begin, end);
+        counts[r] = end - begin < k_row ? end - begin : k_row;
+        status |= cross_topk_columns(similarity, n, m, k_row, k_col, column_out,
+                                     values + r * size, indices + r * size, begin, end);
     }
-    const int merge_threads = dg_threads(m, 256, max_threads);
-    int64_t *position = status ? NULL : malloc((size_t)(merge_threads * team) * sizeof(int64_t));
+    int64_t *position = status ? NULL : malloc((size_t)(ranges * team) * sizeof(int64_t));
     if (!status && !position) status = 2;
-    if (!status) {
-#pragma omp parallel num_threads(merge_threads)
+    if (!status && team == 1) {
+        for (int64_t i = 0; i < size; ++i) row_out[i] = indices[i];
+    } else if (!status) {
+#pragma omp parallel num_threads((int)ranges)
         {
             int64_t begin, end;
-            dg_thread_rows(m, &begin, &end);
+            dg_thread_rows(n, &begin, &end);
             int64_t *own = position + dg_thread() * team;
-            for (int64_t j = begin; j < end; ++j)
-                merge_column(values, indices, counts, team, m, k_col, j, column_out + j * k_col,
-                             own);
+            for (int64_t i = begin; i < end; ++i)
+                merge_row(values, indices, counts, team, n, k_row, i, row_out + i * k_row, own);
         }
     }
     free(position);
