@@ -259,7 +259,8 @@ static void merge_row(const float *values, const int64_t *indices, const int64_t
  * over all rows: its columns' lists are complete (each sees every row once, in order), and the
  * rows' lists of the ranges are merged afterwards, which is cheap because a row segment's top-k
  * needs few insertions (kth_smallest_bound), unlike a column's, whose bound only rises row by
- * row: split by rows, every range would pay that rise again (1.5x the insertions on 2 threads).
+ * row: split by rows, every range would pay that rise again (1.8x the insertions on 2 threads
+ * at 4096 x 4096, 1.2x the time).
  * Returns 1 on bad sizes, 2 when out of memory, 3 when similarity holds a NaN (the caller then
  * runs the reference: NaN order is torch's). */
 int dg_cross_topk(const float *similarity, int64_t n, int64_t m, int64_t k_row, int64_t k_col,
