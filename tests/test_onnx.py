@@ -147,10 +147,17 @@ def test_topk_ties_go_to_the_lower_index():
     assert topk_indices(values.T, 2, dim=0).T.tolist() == [[1, 2], [0, 1]]
 
 
-def test_pixel_distance_is_cdist():
+def test_pixel_distance_is_the_exact_squared_distance():
+    """Bit for bit the squared differences (what the native self kNN computes), and the
+    square of the Euclidean distance computed without the matrix-product shortcut."""
     points = torch.rand(40, 2) * 600
-    torch.testing.assert_close(pixel_distance(points, points), torch.cdist(points, points),
-                               rtol=0, atol=1e-3)
+    difference = points[:, None] - points[None]
+    expected = difference[..., 0] * difference[..., 0] + difference[..., 1] * difference[..., 1]
+    assert torch.equal(pixel_distance(points, points), expected)
+    torch.testing.assert_close(
+        pixel_distance(points, points).sqrt(),
+        torch.cdist(points, points, compute_mode="donot_use_mm_for_euclid_dist"),
+        rtol=0, atol=1e-3)
 
 
 def test_too_few_keypoints_is_a_clear_error(street_pairs, small_exported):

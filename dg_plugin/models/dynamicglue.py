@@ -277,8 +277,10 @@ class DynamicGlue(Matcher):
         """
         num_nodes0 = features0.shape[0]
         similarities: list[Tensor] = []
+        argmaxes: list[tuple[Tensor, Tensor]] | None = [] if self.edge_features else None
+        # the native top-k pass also yields the row / column argmaxes the mutual matching needs
         edges_0to1, edges_1to0 = cross_topk_edges(features0, features1, ptr0, ptr1, self.k_cross,
-                                                  similarities)
+                                                  similarities, argmaxes)
         edge_index = torch.cat([to_node_edges(edges_0to1, 0, num_nodes0),
                                 to_node_edges(edges_1to0, num_nodes0, 0)], 1)
         if not self.edge_features:
@@ -291,7 +293,7 @@ class DynamicGlue(Matcher):
                 [[pair0.start], [pair1.start]], device=edges_0to1.device)
             local_1to0 = edges_1to0[:, in_pair_1to0] - torch.tensor(
                 [[pair1.start], [pair0.start]], device=edges_1to0.device)
-            index0, index1, weights = mutual_nearest_matches(similarities[b])
+            index0, index1, weights = mutual_nearest_matches(similarities[b], *argmaxes[b])
             fundamental = weighted_fundamental(points0[b][index0], points1[b][index1], weights)
             weight_sum = weights.sum() if fundamental is not None else 0.0
             pair_0to1, pair_1to0 = cross_edge_features(
