@@ -195,3 +195,30 @@ def test_exp_is_accurate_on_the_float_range():
     assert ((result - torch_exp).abs() / torch_exp).max() < 2.5e-7
     assert exp_nonpositive(torch.tensor([0.0, -88.0, -1e30, -math.inf])).tolist() == [
         1.0, 0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("n, m", [(1, 1), (130, 129), (257, 1000)])
+def test_in_place_head_over_the_output_block_matches_torch(n, m):
+    """S written into out[:N, :M] (row stride M + 1) becomes log P in place."""
+    scores, logits0, logits1 = random_inputs(n, m, scale=3.0, seed=2)
+    out = torch.full((n + 1, m + 1), float("nan"))
+    out[:n, :m] = scores
+    result = log_assignment_and_matches(out[:n, :m], logits0, logits1, 0.05, out=out)
+    assert result[0].data_ptr() == out.data_ptr()
+    assert_same(result, reference(scores, logits0, logits1, 0.05))
+
+
+def test_in_place_fallback_leaves_the_scores_intact():
+    scores, logits0, logits1 = random_inputs(20, 30, seed=3)
+    scores[19, 29] = math.nan  # the last element: read after every other one
+    out = torch.empty(21, 31)
+    out[:20, :30] = scores
+    assert log_assignment_and_matches(out[:20, :30], logits0, logits1, 0.1, out=out) is None
+    assert torch.equal(out[:20, :30].isnan(), scores.isnan())
+    assert torch.equal(out[:20, :30].nan_to_num(), scores.nan_to_num())
+
+
+def test_out_of_the_wrong_shape_is_rejected():
+    scores, logits0, logits1 = random_inputs(4, 5)
+    with pytest.raises(ValueError, match=r"out must be a contiguous float32 \(5, 6\)"):
+        log_assignment_and_matches(scores, logits0, logits1, 0.1, out=torch.empty(5, 5))

@@ -214,11 +214,19 @@ def test_native_kernel_matches_pyg(edge_dim, k):
         weight, bias = sparse_attention._fused_projection(conv)
         edge_weight = (None if edge_dim is None
                        else conv.lin_edge.weight.view(HEADS, DIM // HEADS, edge_dim))
-        out = sparse_attention._native_attention(
-            torch.addmm(bias, x, weight.T), table.sources,
-            None if edge_attr is None else table.edge_table(edge_attr), edge_weight, HEADS)
-        assert out is not None  # the kernel ran, not a fallback
-        torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
+        with torch.no_grad():  # non-zero biases of every projection
+            for linear in (conv.lin_query, conv.lin_key, conv.lin_value, conv.lin_skip):
+                linear.bias.normal_()
+        expected = conv(x, edge_index, edge_attr)
+        weight, bias = sparse_attention._fused_projection(conv)
+        edges = None if edge_attr is None else table.edge_table(edge_attr)
+        # biases in the GEMM, or added by the kernel (b_k dropped: it cancels in the softmax)
+        for projected, kernel_bias in ((torch.addmm(bias, x, weight.T), None),
+                                       (x @ weight.T, bias)):
+            out = sparse_attention._native_attention(projected, table.sources, edges,
+                                                     edge_weight, HEADS, bias=kernel_bias)
+            assert out is not None  # the kernel ran, not a fallback
+            torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
         torch.testing.assert_close(transformer_conv(conv, x, table, edge_attr), expected,
                                    atol=1e-5, rtol=0)
 

@@ -39,6 +39,7 @@ from dg_plugin.geometry import (cross_edge_features, normalize_keypoints,
 from dg_plugin.graph import (cross_topk_edges, mutual_nearest_matches,
                              self_knn_edges, to_node_edges)
 from dg_plugin.losses import batch_nll_loss
+from dg_plugin import native
 from dg_plugin.models import sparse_attention
 from dg_plugin.native import head as native_head
 from dg_plugin.models.base import Matcher, check_heads, check_pair_inputs, input_projection
@@ -148,10 +149,21 @@ class AssignmentHead(nn.Module):
         assignment, both logits and ``(matches0, matches1, scores0, scores1)``. Without
         autograd on the CPU the native kernel (:mod:`dg_plugin.native.head`) does both in two
         passes over ``S``."""
-        scores, logits0, logits1 = self.scores(nodes0, nodes1)
-        fused = native_head.log_assignment_and_matches(scores, logits0, logits1, threshold)
-        if fused is not None:
-            return fused[0], logits0, logits1, fused[1]
+        if torch.is_grad_enabled() or nodes0.device.type != "cpu" or not native.enabled():
+            scores, logits0, logits1 = self.scores(nodes0, nodes1)
+        else:
+            # The similarity GEMM writes straight into the output's (N, M) block and the
+            # kernel turns it into log P in place: one (N, M) allocation, not two.
+            n, m = nodes0.shape[0], nodes1.shape[0]
+            out = nodes0.new_empty(n + 1, m + 1)
+            scores = torch.mm(self.projection(nodes0) * self.scale,
+                              self.projection(nodes1).T, out=out[:n, :m])
+            logits0 = self.matchability(nodes0).squeeze(-1)
+            logits1 = self.matchability(nodes1).squeeze(-1)
+            fused = native_head.log_assignment_and_matches(scores, logits0, logits1, threshold,
+                                                           out=out)
+            if fused is not None:
+                return fused[0], logits0, logits1, fused[1]
         log_assignment = log_assignment_matrix(scores, logits0, logits1)
         return (log_assignment, logits0, logits1,
                 mutual_matches(log_assignment[:-1, :-1], threshold))

@@ -242,10 +242,14 @@ def _pulled_back_attention(conv: TransformerConv, x: Tensor, sources: Tensor,
 
 
 def _native_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
-                      edge_weight: Tensor | None, heads: int, statistics: bool = False
-                      ) -> Tensor | tuple[Tensor, Tensor] | None:
+                      edge_weight: Tensor | None, heads: int, statistics: bool = False,
+                      bias: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor] | None:
     """:func:`_dense_attention` by the fused C kernel (``dg_plugin/native/attention.c``): one
     pass per target over its ``k`` source rows, nothing of size ``(N k, .)`` written.
+
+    ``bias`` (``(4W,)``, :func:`_fused_projection`'s) is added by the kernel when given, so that
+    ``projected`` may come from a plain ``mm`` (``addmm`` spends a pass copying the broadcast
+    bias into its output first).
 
     With ``statistics`` also returns ``(W + 1,)`` float64: the column sums of the output and the
     sum of its squared row norms (what PairNorm needs). None when the kernel is unavailable or
@@ -256,13 +260,13 @@ def _native_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
     # (heads, edge_dim, C): the kernel's edge terms become dot products / axpys over C.
     edge_weight = None if edge_weight is None else edge_weight.transpose(1, 2).contiguous()
     if (library is None or projected.dtype != torch.float32
-            or not native.usable(projected, sources, edges, edge_weight)):
+            or not native.usable(projected, sources, edges, edge_weight, bias)):
         return None
     num_nodes, k = sources.shape
     width = projected.shape[1] // 4
     out = projected.new_empty(num_nodes, width)
     edge_dim = 0 if edges is None else edges.shape[-1]
-    arguments = [native.pointer(t) for t in (projected, sources, edges, edge_weight, out)]
+    arguments = [native.pointer(t) for t in (projected, bias, sources, edges, edge_weight, out)]
     sizes = [ctypes.c_int64(v) for v in (num_nodes, k, heads, width // heads, edge_dim)]
     sums = torch.empty(width + 1, dtype=torch.float64) if statistics else None
     status = library.dg_attention_forward(*arguments, native.pointer(sums), *sizes,
@@ -314,13 +318,14 @@ def residual_update_(conv: TransformerConv, x: Tensor, table: NeighbourTable,
     workspace = Workspace() if workspace is None else workspace
     edges = None if edge_attr is None else table.edge_table(edge_attr)
     weight, bias = _fused_projection(conv)
-    projected = torch.addmm(bias, x, weight.T,
-                            out=workspace.get("projected", (x.shape[0], weight.shape[0]), x))
+    projected = torch.mm(x, weight.T,
+                         out=workspace.get("projected", (x.shape[0], weight.shape[0]), x))
     edge_weight = (None if edge_attr is None
                    else conv.lin_edge.weight.view(conv.heads, conv.out_channels, -1))
     result = _native_attention(projected, table.sources, edges, edge_weight, conv.heads,
-                               statistics=norm is not None)
+                               statistics=norm is not None, bias=bias)
     if result is None:  # tensors the kernel cannot take (sizes beyond its limits)
+        projected += bias
         message = _chunked_attention(projected, table.sources, edges, edge_weight, conv.heads,
                                      CHUNK_SIZE, workspace)
         return x + (message if norm is None else norm(message))
@@ -378,9 +383,12 @@ def transformer_conv(conv: TransformerConv, x: Tensor, table: NeighbourTable,
     workspace = Workspace() if workspace is None else workspace
     projected = torch.addmm(bias, x, weight.T,
                             out=workspace.get("projected", (x.shape[0], weight.shape[0]), x))
-    if use_native:
-        out = _native_attention(projected, table.sources, edges, edge_weight, conv.heads)
+    if use_native and native.library("attention") is not None:
+        projected = torch.mm(x, weight.T, out=projected)
+        out = _native_attention(projected, table.sources, edges, edge_weight, conv.heads,
+                                bias=bias)
         if out is not None:
             return out
+        projected += bias
     return _chunked_attention(projected, table.sources, edges, edge_weight, conv.heads,
                               chunk_size, workspace)

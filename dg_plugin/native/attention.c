@@ -6,7 +6,11 @@
  *   alpha_jh = softmax_j(logit_jh)
  *   out_ih   = sum_j alpha_jh v_{s(i,j)}h + W_e,h (sum_j alpha_jh a_ij) + skip_ih
  *
- * projected: (N, 4W) rows [q | k | v | skip]; sources: (N, k) int64; edges: (N, k, E) or NULL;
+ * projected: (N, 4W) rows [q | k | v | skip] without biases; bias: (4W,) [b_q | b_k | b_v | b_s]
+ * (b_q scaled like q) or NULL. The biases are added here rather than by the GEMM (addmm first
+ * copies the broadcast bias into its whole (N, 4W) output): q gets b_q, b_k cancels in the
+ * softmax (q . b_k is the same for every j), and b_v + b_s is added once per target since the
+ * alpha sum to one. sources: (N, k) int64; edges: (N, k, E) or NULL;
  * edge_weight: (H, E, C) (lin_edge.weight viewed (H, C, E), transposed) or NULL; out: (N, W).
  * statistics: NULL, or (W + 1) doubles that receive the column sums of the rows written and the
  * sum of their squared norms (PairNorm's mean and scale, without another pass over out).
@@ -23,6 +27,7 @@
 #define MAX_K 64
 #define MAX_HEADS 16
 #define MAX_EDGE 16
+#define MAX_CHANNELS 128
 #ifndef PREFETCH_AHEAD
 #define PREFETCH_AHEAD 1
 #endif
@@ -34,16 +39,24 @@ static inline float dot(const float *a, const float *b, int64_t n) {
     return acc;
 }
 
-static int attention_rows(const float *projected, const int64_t *sources, const float *edges,
+static int attention_rows(const float *projected, const float *bias, const int64_t *sources,
+                          const float *edges,
                           const float *edge_weight, float *out, double *statistics,
                           int64_t num_nodes, int64_t k, int64_t heads, int64_t channels,
                           int64_t edge_dim, int64_t begin, int64_t end) {
     const int64_t width = heads * channels, stride = 4 * width;
     float logits[MAX_HEADS][MAX_K];
+    float query_buffer[MAX_HEADS * MAX_CHANNELS];
     float query_edge[MAX_HEADS][MAX_EDGE];
     float edge_sum[MAX_HEADS][MAX_EDGE];
     for (int64_t i = begin; i < end; ++i) {
         const float *query = projected + i * stride;
+        if (bias) {
+#pragma omp simd
+            for (int64_t c = 0; c < width; ++c) query_buffer[c] = query[c] + bias[c];
+            query = query_buffer;
+        }
+        const float *skip = projected + i * stride + 3 * width;
         const int64_t *row_sources = sources + i * k;
         const float *row_edges = edges ? edges + i * k * edge_dim : NULL;
         for (int64_t j = 0; j < k; ++j) {
@@ -90,7 +103,13 @@ static int attention_rows(const float *projected, const int64_t *sources, const 
             for (int64_t j = 0; j < k; ++j) logits[h][j] *= inverse;
         }
         float *target = out + i * width;
-        memcpy(target, query + 3 * width, (size_t)width * sizeof(float));
+        if (bias) {
+            const float *value_bias = bias + 2 * width, *skip_bias = bias + 3 * width;
+#pragma omp simd
+            for (int64_t c = 0; c < width; ++c) target[c] = skip[c] + (value_bias[c] + skip_bias[c]);
+        } else {
+            memcpy(target, skip, (size_t)width * sizeof(float));
+        }
         for (int64_t j = 0; j < k; ++j) {
             const float *value = projected + row_sources[j] * stride + 2 * width;
             for (int64_t h = 0; h < heads; ++h) {
@@ -133,11 +152,13 @@ static int attention_rows(const float *projected, const int64_t *sources, const 
 /* All rows, over the OpenMP threads (PyTorch's own pool: see native/__init__.py). Returns 0,
  * 1 when k, heads or edge_dim exceed the fixed limits, 2 for a source outside [0, num_nodes),
  * 3 when out of memory. statistics (if not NULL) is overwritten. */
-int dg_attention_forward(const float *projected, const int64_t *sources, const float *edges,
+int dg_attention_forward(const float *projected, const float *bias, const int64_t *sources,
+                         const float *edges,
                          const float *edge_weight, float *out, double *statistics,
                          int64_t num_nodes, int64_t k, int64_t heads, int64_t channels,
                          int64_t edge_dim, int64_t max_threads) {
-    if (k > MAX_K || heads > MAX_HEADS || edge_dim > MAX_EDGE || k < 1) return 1;
+    if (k > MAX_K || heads > MAX_HEADS || edge_dim > MAX_EDGE || k < 1 || channels > MAX_CHANNELS)
+        return 1;
     const int64_t slots = heads * channels + 1;
     const int threads = dg_threads(num_nodes, 64, max_threads);
     double *partial = NULL;
@@ -150,7 +171,7 @@ int dg_attention_forward(const float *projected, const int64_t *sources, const f
     {
         int64_t begin, end;
         dg_thread_rows(num_nodes, &begin, &end);
-        status |= attention_rows(projected, sources, edges, edge_weight, out,
+        status |= attention_rows(projected, bias, sources, edges, edge_weight, out,
                                  partial ? partial + dg_thread() * slots : NULL, num_nodes, k,
                                  heads, channels, edge_dim, begin, end);
     }

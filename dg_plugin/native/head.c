@@ -91,8 +91,9 @@ WIDE_VECTORS void dg_head_exp(const float *x, float *y, int64_t n) {
 /* Step 1 over rows [begin, end): row_terms[i] = r_i; partial = this thread's column running max
  * (m floats), column sum of exp(S - max) (m floats) and a block-max scratch (m floats).
  * Returns 1 when S holds a non-finite value or |S| > FLT_MAX / 4, or logits0 a NaN. */
-WIDE_VECTORS static int reduce_rows(const float *scores, const float *logits0, float *row_terms,
-                                    float *partial, int64_t m, int64_t begin, int64_t end) {
+WIDE_VECTORS static int reduce_rows(const float *scores, int64_t ld, const float *logits0,
+                                    float *row_terms, float *partial, int64_t m, int64_t begin,
+                                    int64_t end) {
     float *col_max = partial, *col_sum = partial + m, *block_max = partial + 2 * m;
     for (int64_t j = 0; j < m; ++j) {
         col_max[j] = -INFINITY;
@@ -107,7 +108,7 @@ WIDE_VECTORS static int reduce_rows(const float *scores, const float *logits0, f
     for (int64_t first = begin; first < end; first += block) {
         const int64_t last = first + block < end ? first + block : end;
         for (int64_t i = first; i < last; ++i) {
-            const float *row = scores + i * m;
+            const float *row = scores + i * ld;
             float peak = -INFINITY;
             if (i == first) {
 #pragma omp simd reduction(max : peak) reduction(+ : check)
@@ -136,7 +137,7 @@ WIDE_VECTORS static int reduce_rows(const float *scores, const float *logits0, f
             col_max[j] = raised;
         }
         for (int64_t i = first; i < last; ++i) {
-            const float *row = scores + i * m;
+            const float *row = scores + i * ld;
             const float peak = row_terms[i];
             float total = 0.0f;
 #pragma omp simd reduction(+ : total)
@@ -172,7 +173,8 @@ static float column_term(const float *partials, int threads, float logit, int64_
 /* Step 3 over rows [begin, end): out rows, out[i, m], best1[i] = argmax_j out_ij (first on
  * ties), and this thread's column max (col_best, m floats) and argmax (col_arg, m int32s; the
  * lowest row on ties). */
-static void write_rows(const float *scores, const float *logits0, const float *row_terms,
+static void write_rows(const float *scores, int64_t ld, const float *logits0,
+                       const float *row_terms,
                        const float *col_terms, float *out, int64_t *best1, float *col_best,
                        int32_t *col_arg, int64_t m, int64_t begin, int64_t end) {
     for (int64_t j = 0; j < m; ++j) {
@@ -180,7 +182,7 @@ static void write_rows(const float *scores, const float *logits0, const float *r
         col_arg[j] = (int32_t)begin;
     }
     for (int64_t i = begin; i < end; ++i) {
-        const float *row = scores + i * m;
+        const float *row = scores + i * ld;
         float *target = out + i * (m + 1);
         const float r = row_terms[i];
         const int32_t index = (int32_t)i;
@@ -219,13 +221,15 @@ static void write_rows(const float *scores, const float *logits0, const float *r
 }
 
 /* The whole head (file comment) on up to max_threads threads (<= 0: OpenMP's default).
+ * scores: row i at scores + i * ld. It may be out itself (ld = m + 1, S in out[:n, :m]): the
+ * first step only reads S, and the write step reads each S_ij just before overwriting it.
  * out (n + 1, m + 1); matches0, scores0 (n); matches1, scores1 (m): -1 and 0 where unmatched.
  * A match needs exp(out_ij) > threshold in float, as torch compares a float32 tensor with a
  * Python float. Returns 0; 1 for scores or logits the kernel does not take (file comment);
  * 2 for N or M beyond int32; 3 when out of memory. */
-int dg_head(const float *scores, const float *logits0, const float *logits1, float threshold,
-            float *out, int64_t *matches0, int64_t *matches1, float *scores0, float *scores1,
-            int64_t n, int64_t m, int64_t max_threads) {
+int dg_head(const float *scores, int64_t ld, const float *logits0, const float *logits1,
+            float threshold, float *out, int64_t *matches0, int64_t *matches1, float *scores0,
+            float *scores1, int64_t n, int64_t m, int64_t max_threads) {
     if (n >= INT32_MAX || m >= INT32_MAX) return 2;  /* col_arg is int32 */
     const int threads = dg_threads(n, 64, max_threads);
     /* Per thread: column partials (3m floats), column max of log P (m) and its row (m int32);
@@ -245,7 +249,7 @@ int dg_head(const float *scores, const float *logits0, const float *logits1, flo
         int64_t begin, end;
         dg_thread_rows(n, &begin, &end);
         if (t == 0) team = omp_get_num_threads();
-        if (reduce_rows(scores, logits0, row_terms, partials + (size_t)t * 3 * m, m, begin, end)) {
+        if (reduce_rows(scores, ld, logits0, row_terms, partials + (size_t)t * 3 * m, m, begin, end)) {
 #pragma omp atomic write
             status = 1;
         }
@@ -262,7 +266,7 @@ int dg_head(const float *scores, const float *logits0, const float *logits1, flo
 #pragma omp atomic read
         failed = status;
         if (!failed) {
-            write_rows(scores, logits0, row_terms, col_terms, out, best1,
+            write_rows(scores, ld, logits0, row_terms, col_terms, out, best1,
                        col_best + (size_t)t * m, col_arg + (size_t)t * m, m, begin, end);
 #pragma omp barrier
             float *last_row = out + n * (m + 1);

@@ -33,12 +33,18 @@ def _check(scores: Tensor, logits0: Tensor, logits1: Tensor) -> None:
 
 
 def log_assignment_and_matches(scores: Tensor, logits0: Tensor, logits1: Tensor,
-                               threshold: float) -> tuple[Tensor, Matches] | None:
+                               threshold: float, out: Tensor | None = None
+                               ) -> tuple[Tensor, Matches] | None:
     """``log_assignment_matrix(scores, logits0, logits1)`` and ``mutual_matches`` of its
     ``[:-1, :-1]`` block, in two passes over ``scores``.
 
     Args:
-        scores: ``(N, M)`` similarity ``S``, float32.
+        scores: ``(N, M)`` similarity ``S``, float32; either contiguous, or ``out[:N, :M]``.
+        out: ``(N + 1, M + 1)`` float32 to write the log assignment into, or None for a new
+            tensor. With ``scores = out[:N, :M]`` (a similarity GEMM written there with
+            ``torch.mm(..., out=out[:N, :M])``) the head runs in place: the only ``(N, M)``
+            memory of the head is then its output, whose first touch (page faults) is the
+            GEMM's, instead of a second fresh matrix (about 25 ms at 4096 x 4096 here).
         logits0: ``(N,)`` matchability logits of image 0; ``logits1`` ``(M,)`` of image 1.
         threshold: minimum ``P_ij`` of a match (compared in float32, as torch does).
 
@@ -58,15 +64,25 @@ def log_assignment_and_matches(scores: Tensor, logits0: Tensor, logits1: Tensor,
     if library is None or any(t.dtype != torch.float32 or t.device.type != "cpu"
                               for t in tensors):
         return None
-    scores, logits0, logits1 = (t.contiguous() for t in tensors)
-    if not native.usable(scores, logits0, logits1):
-        return None
     n, m = scores.shape
-    out = scores.new_empty(n + 1, m + 1)
+    in_place = (out is not None and scores.numel() > 0 and scores.data_ptr() == out.data_ptr()
+                and scores.stride() == (m + 1, 1))
+    if out is not None and (out.shape != (n + 1, m + 1) or out.dtype != torch.float32
+                            or not out.is_contiguous()):
+        raise ValueError(f"out must be a contiguous float32 ({n + 1}, {m + 1}) tensor, got "
+                         f"{out.dtype} {tuple(out.shape)}")
+    if not in_place:
+        scores = scores.contiguous()
+    logits0, logits1 = logits0.contiguous(), logits1.contiguous()
+    if not native.usable(scores if not in_place else out, logits0, logits1):
+        return None
+    if out is None:
+        out = scores.new_empty(n + 1, m + 1)
     matches0, matches1 = torch.empty(n, dtype=torch.int64), torch.empty(m, dtype=torch.int64)
     scores0, scores1 = scores.new_empty(n), scores.new_empty(m)
     status = library.dg_head(
-        *(native.pointer(t) for t in (scores, logits0, logits1)), ctypes.c_float(threshold),
+        native.pointer(scores), ctypes.c_int64(m + 1 if in_place else m),
+        *(native.pointer(t) for t in (logits0, logits1)), ctypes.c_float(threshold),
         *(native.pointer(t) for t in (out, matches0, matches1, scores0, scores1)),
         ctypes.c_int64(n), ctypes.c_int64(m), native.threads())
     if status:
