@@ -153,9 +153,15 @@ def self_knn_edges(keypoints: Tensor, ptr: Tensor, k: int) -> Tensor:
     return torch.cat(edges, 1) if edges else _empty_edges(keypoints.device)
 
 
-def descriptor_similarity(descriptors0: Tensor, descriptors1: Tensor) -> Tensor:
-    """Cosine similarity ``(N, M)``: the dot product of the L2-normalised descriptors."""
-    return F.normalize(descriptors0, dim=-1) @ F.normalize(descriptors1, dim=-1).transpose(-1, -2)
+def descriptor_similarity(descriptors0: Tensor, descriptors1: Tensor,
+                          out: Tensor | None = None) -> Tensor:
+    """Cosine similarity ``(N, M)``: the dot product of the L2-normalised descriptors
+    (written into ``out``, an ``(N, M)`` matrix or block of one, when given; 2-D inputs)."""
+    normalized0 = F.normalize(descriptors0, dim=-1)
+    normalized1 = F.normalize(descriptors1, dim=-1).transpose(-1, -2)
+    if out is None:
+        return normalized0 @ normalized1
+    return torch.mm(normalized0, normalized1, out=out)
 
 
 def _native_cross_topk(similarity: Tensor, k_row: int, k_col: int
@@ -166,13 +172,16 @@ def _native_cross_topk(similarity: Tensor, k_row: int, k_col: int
     unavailable or cannot take ``similarity``, and when it holds a NaN (torch's NaN order is the
     reference's business; the kernel notices NaN in its pass, no extra check)."""
     library = native.library("graph")
-    if (library is None or similarity.dtype != torch.float32
-            or not native.usable(similarity)):
-        return None
     n, m = similarity.shape
+    # contiguous, or the (n, m) block of a wider matrix (DynamicGlue's output buffer)
+    rows_ok = similarity.stride(1) == 1 and similarity.stride(0) >= m
+    if (library is None or similarity.dtype != torch.float32 or similarity.device.type != "cpu"
+            or not rows_ok or (torch.is_grad_enabled() and similarity.requires_grad)):
+        return None
     sources1 = torch.empty(n, k_row, dtype=torch.long)
     sources0 = torch.empty(m, k_col, dtype=torch.long)
-    status = library.dg_cross_topk(native.pointer(similarity), ctypes.c_int64(n),
+    status = library.dg_cross_topk(native.pointer(similarity), ctypes.c_int64(similarity.stride(0)),
+                                   ctypes.c_int64(n),
                                    ctypes.c_int64(m), ctypes.c_int64(k_row), ctypes.c_int64(k_col),
                                    native.pointer(sources1), native.pointer(sources0),
                                    native.threads())
@@ -193,8 +202,8 @@ def _row_and_column_argmax(similarity: Tensor) -> tuple[Tensor, Tensor]:
 
 def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, ptr1: Tensor,
                      k: int, similarities: list[Tensor] | None = None,
-                     argmaxes: list[tuple[Tensor, Tensor]] | None = None
-                     ) -> tuple[Tensor, Tensor]:
+                     argmaxes: list[tuple[Tensor, Tensor]] | None = None,
+                     buffers: list[Tensor] | None = None) -> tuple[Tensor, Tensor]:
     """Link every keypoint to the ``k`` most similar descriptors of the other image of its pair.
 
     Similarity is :func:`descriptor_similarity` (cosine), per pair. On CPU float32 without
@@ -211,6 +220,11 @@ def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, p
         argmaxes: when a list is given, each pair's ``(best1 (N_b,), best0 (M_b,))`` is appended:
             the first index of the maximum of each row / column of the similarity, as
             :func:`mutual_nearest_matches` takes them (-1 where the other image is empty).
+        buffers: optional, one float tensor per pair with at least ``(N_b, M_b)`` elements in
+            its leading block (DynamicGlue passes its ``(N_b + 1, M_b + 1)`` log-assignment
+            outputs): each similarity is written into ``buffer[:N_b, :M_b]`` instead of a new
+            matrix, which saves a fresh ``(N, M)`` allocation (its page faults cost as much as
+            the product at 4096 x 4096 on these CPUs). The ``similarities`` are then those views.
 
     Returns:
         ``edges_0to1 (2, E01)``: row 0 indexes ``descriptors0`` (source), row 1 ``descriptors1``
@@ -221,7 +235,7 @@ def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, p
     """
     device = descriptors0.device
     edges_0to1, edges_1to0 = [], []
-    for pair0, pair1 in zip(pair_slices(ptr0), pair_slices(ptr1)):
+    for b, (pair0, pair1) in enumerate(zip(pair_slices(ptr0), pair_slices(ptr1))):
         n, m = pair0.stop - pair0.start, pair1.stop - pair1.start
         if n == 0 or m == 0:
             if similarities is not None:
@@ -230,7 +244,9 @@ def cross_topk_edges(descriptors0: Tensor, descriptors1: Tensor, ptr0: Tensor, p
                 argmaxes.append((torch.full((n,), -1, device=device),
                                  torch.full((m,), -1, device=device)))
             continue
-        similarity = descriptor_similarity(descriptors0[pair0], descriptors1[pair1])  # (n, m)
+        out = None if buffers is None else buffers[b][:n, :m]
+        similarity = descriptor_similarity(descriptors0[pair0], descriptors1[pair1],
+                                           out=out)  # (n, m)
         if similarities is not None:
             similarities.append(similarity)
         k_from1, k_from0 = min(k, m), min(k, n)

@@ -143,19 +143,19 @@ class AssignmentHead(nn.Module):
         scores, logits0, logits1 = self.scores(nodes0, nodes1)
         return log_assignment_matrix(scores, logits0, logits1), logits0, logits1
 
-    def match(self, nodes0: Tensor, nodes1: Tensor, threshold: float
+    def match(self, nodes0: Tensor, nodes1: Tensor, threshold: float, out: Tensor | None = None
               ) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor, Tensor, Tensor]]:
         """:meth:`forward` and :func:`mutual_matches` of its ``P`` at ``threshold``: the log
         assignment, both logits and ``(matches0, matches1, scores0, scores1)``. Without
         autograd on the CPU the native kernel (:mod:`dg_plugin.native.head`) does both in two
-        passes over ``S``."""
+        passes over ``S``, writing into ``out`` (``(N + 1, M + 1)``) when given."""
         if torch.is_grad_enabled() or nodes0.device.type != "cpu" or not native.enabled():
             scores, logits0, logits1 = self.scores(nodes0, nodes1)
         else:
             # The similarity GEMM writes straight into the output's (N, M) block and the
             # kernel turns it into log P in place: one (N, M) allocation, not two.
             n, m = nodes0.shape[0], nodes1.shape[0]
-            out = nodes0.new_empty(n + 1, m + 1)
+            out = nodes0.new_empty(n + 1, m + 1) if out is None else out
             scores = torch.mm(self.projection(nodes0) * self.scale,
                               self.projection(nodes1).T, out=out[:n, :m])
             logits0 = self.matchability(nodes0).squeeze(-1)
@@ -281,18 +281,21 @@ class DynamicGlue(Matcher):
     @torch.no_grad()
     def _cross_graph(self, features0: Tensor, features1: Tensor, points0: list[Tensor],
                      points1: list[Tensor], ptr0: Tensor, ptr1: Tensor,
-                     time_difference: Tensor) -> tuple[Tensor, Tensor | None]:
+                     time_difference: Tensor, buffers: list[Tensor] | None = None
+                     ) -> tuple[Tensor, Tensor | None]:
         """Cross edges (node indices, both directions) and their ``(E, 5)`` features or None.
 
         ``features0/1`` are the descriptors (or current embeddings) used for the top-k
-        similarity and for the lightweight mutual-nearest-neighbour matching.
+        similarity and for the lightweight mutual-nearest-neighbour matching; ``buffers`` the
+        pairs' log-assignment outputs, which hold the similarity until the head overwrites it
+        (:func:`~dg_plugin.graph.cross_topk_edges`).
         """
         num_nodes0 = features0.shape[0]
         similarities: list[Tensor] = []
         argmaxes: list[tuple[Tensor, Tensor]] | None = [] if self.edge_features else None
         # the native top-k pass also yields the row / column argmaxes the mutual matching needs
         edges_0to1, edges_1to0 = cross_topk_edges(features0, features1, ptr0, ptr1, self.k_cross,
-                                                  similarities, argmaxes)
+                                                  similarities, argmaxes, buffers)
         edge_index = torch.cat([to_node_edges(edges_0to1, 0, num_nodes0),
                                 to_node_edges(edges_1to0, num_nodes0, 0)], 1)
         if not self.edge_features:
@@ -394,8 +397,16 @@ class DynamicGlue(Matcher):
                                     self_knn_edges(keypoints1, ptr1, self.k_self) + num_nodes0],
                                    1)
         with record_function("dynamicglue.cross_graph"):
+            # Inference on the CPU: each pair's log-assignment output is allocated here and
+            # holds the cross similarity until the head overwrites it (one (N, M) matrix).
+            buffers = None
+            if (not torch.is_grad_enabled() and keypoints0.device.type == "cpu"
+                    and dtype == torch.float32 and native.enabled()):
+                buffers = [descriptors0.new_empty(p0.stop - p0.start + 1, p1.stop - p1.start + 1)
+                           for p0, p1 in zip(slices0, slices1)]
             cross_edges, cross_attr = self._cross_graph(descriptors0, descriptors1, points0,
-                                                        points1, ptr0, ptr1, time_difference)
+                                                        points1, ptr0, ptr1, time_difference,
+                                                        buffers)
 
         x = torch.cat([self.input_projection(descriptors0), self.input_projection(descriptors1)])
         if x.shape[0] > 0:
@@ -410,7 +421,7 @@ class DynamicGlue(Matcher):
                     with record_function("dynamicglue.cross_graph"):
                         cross_edges, cross_attr = self._cross_graph(
                             x[:num_nodes0], x[num_nodes0:], points0, points1, ptr0, ptr1,
-                            time_difference)
+                            time_difference, buffers)
                     cross_table = self._neighbour_table(cross_edges, num_nodes, "cross")
                     edge_input = None if cross_attr is None else scale_edge_features(cross_attr)
                 with record_function("dynamicglue.layers"):
@@ -424,10 +435,11 @@ class DynamicGlue(Matcher):
             "matches0", "matches1", "matching_scores0", "matching_scores1", "matchability0",
             "matchability1")}
         log_assignment = []
-        for pair0, pair1 in zip(slices0, slices1):
+        for b, (pair0, pair1) in enumerate(zip(slices0, slices1)):
             with record_function("dynamicglue.head"):
                 pair_assignment, logits0, logits1, matches = self.head.match(
-                    nodes0[pair0], nodes1[pair1], self.filter_threshold)
+                    nodes0[pair0], nodes1[pair1], self.filter_threshold,
+                    None if buffers is None else buffers[b])
             log_assignment.append(pair_assignment)
             for key, value in zip(("matches0", "matches1", "matching_scores0",
                                    "matching_scores1"), matches):

@@ -175,7 +175,8 @@ static inline uint32_t column_candidates(const float *row, const float *column_w
  * column_out (m, k_col), and for each row the best min(k_row, end - begin) of its segment into
  * row_values / row_indices (n, k_row) of this range. Returns 2 when out of memory, 3 when a NaN
  * is seen. */
-static int cross_topk_columns(const float *similarity, int64_t n, int64_t m, int64_t k_row,
+static int cross_topk_columns(const float *similarity, int64_t ld, int64_t n, int64_t m,
+                              int64_t k_row,
                               int64_t k_col, int64_t *column_out, float *row_values,
                               int64_t *row_indices, int64_t begin, int64_t end) {
     const int64_t width = end - begin, k_segment = k_row < width ? k_row : width;
@@ -190,7 +191,7 @@ static int cross_topk_columns(const float *similarity, int64_t n, int64_t m, int
     int64_t *column_indices = column_out + begin * k_col;
     int status = 0;
     for (int64_t i = 0; i < n && !status; ++i) {
-        const float *row = similarity + i * m + begin;
+        const float *row = similarity + i * ld + begin;
         if (i < k_col) {
             /* Every row enters the lists until they are full. */
             for (int64_t j = 0; j < width; ++j) {
@@ -254,7 +255,8 @@ static void merge_row(const float *values, const int64_t *indices, const int64_t
     }
 }
 
-/* similarity: (n, m); row_out: (n, k_row) int64, 1 <= k_row <= m; column_out: (m, k_col)
+/* similarity: (n, m), row i at similarity + i * ld (ld >= m: it may be the (n, m) block of a
+ * wider matrix); row_out: (n, k_row) int64, 1 <= k_row <= m; column_out: (m, k_col)
  * int64, 1 <= k_col <= n. Each of at most max_threads OpenMP threads takes a range of columns
  * over all rows: its columns' lists are complete (each sees every row once, in order), and the
  * rows' lists of the ranges are merged afterwards, which is cheap because a row segment's top-k
@@ -263,9 +265,9 @@ static void merge_row(const float *values, const int64_t *indices, const int64_t
  * at 4096 x 4096, 1.2x the time).
  * Returns 1 on bad sizes, 2 when out of memory, 3 when similarity holds a NaN (the caller then
  * runs the reference: NaN order is torch's). */
-int dg_cross_topk(const float *similarity, int64_t n, int64_t m, int64_t k_row, int64_t k_col,
-                  int64_t *row_out, int64_t *column_out, int64_t max_threads) {
-    if (k_row < 1 || k_row > m || k_col < 1 || k_col > n) return 1;
+int dg_cross_topk(const float *similarity, int64_t ld, int64_t n, int64_t m, int64_t k_row,
+                  int64_t k_col, int64_t *row_out, int64_t *column_out, int64_t max_threads) {
+    if (k_row < 1 || k_row > m || k_col < 1 || k_col > n || ld < m) return 1;
     const int64_t ranges = dg_threads(m, 64, max_threads), size = n * k_row;
     float *values = malloc((size_t)(ranges * size) * sizeof(float));
     int64_t *indices = malloc((size_t)(ranges * size + ranges) * sizeof(int64_t));
@@ -284,7 +286,7 @@ int dg_cross_topk(const float *similarity, int64_t n, int64_t m, int64_t k_row, 
         const int64_t r = dg_thread();
         if (r == 0) team = omp_get_num_threads();
         counts[r] = end - begin < k_row ? end - begin : k_row;
-        status |= cross_topk_columns(similarity, n, m, k_row, k_col, column_out,
+        status |= cross_topk_columns(similarity, ld, n, m, k_row, k_col, column_out,
                                      values + r * size, indices + r * size, begin, end);
     }
     int64_t *position = status ? NULL : malloc((size_t)(ranges * team) * sizeof(int64_t));
