@@ -632,7 +632,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", type=int, nargs="*", default=[512, 1024, 2048, 4096],
                         help="keypoints per image (N = M); none: only the training table")
-    parser.add_argument("--repeats", type=int, default=3, help="timed calls per matcher")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls per matcher")
     parser.add_argument("--warmup", type=int, default=1, help="untimed calls per matcher")
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     parser.add_argument("--matchers", nargs="+", default=list(MATCHERS), choices=MATCHERS)
