@@ -30,6 +30,13 @@ in a second, equal form (:func:`_pulled_back_attention`: the query pulled back t
 projection, the value projection applied after the weighted sum of the raw ``x``), whose
 backward is a few batched GEMMs. ``compiled=True`` (inference, CPU or CUDA) runs the inference
 expression through ``torch.compile``, which fuses the gather, products and softmax.
+
+On the CPU without autograd the chunked form is itself replaced by the fused C kernel of
+``dg_plugin/native/attention.c`` where it can be built (:func:`_native_attention`): one pass
+per target over its ``k`` source rows, the biases added in the kernel so that the projection is
+a plain ``mm``. For one graph :func:`residual_update_` also gathers PairNorm's statistics in
+that pass and applies ``x += PairNorm(message)`` in one more. The chunked PyTorch form remains
+the CPU path without a C compiler (or with ``DG_NATIVE=0``).
 """
 
 from __future__ import annotations
