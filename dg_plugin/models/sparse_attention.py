@@ -250,13 +250,15 @@ def _pulled_back_attention(conv: TransformerConv, x: Tensor, sources: Tensor,
 
 def _native_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
                       edge_weight: Tensor | None, heads: int, statistics: bool = False,
-                      bias: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor] | None:
+                      bias: Tensor | None = None, out: Tensor | None = None
+                      ) -> Tensor | tuple[Tensor, Tensor] | None:
     """:func:`_dense_attention` by the fused C kernel (``dg_plugin/native/attention.c``): one
     pass per target over its ``k`` source rows, nothing of size ``(N k, .)`` written.
 
     ``bias`` (``(4W,)``, :func:`_fused_projection`'s) is added by the kernel when given, so that
     ``projected`` may come from a plain ``mm`` (``addmm`` spends a pass copying the broadcast
-    bias into its output first).
+    bias into its output first). ``out`` (``(N, W)``, contiguous) receives the result when
+    given, else a new tensor.
 
     With ``statistics`` also returns ``(W + 1,)`` float64: the column sums of the output and the
     sum of its squared row norms (what PairNorm needs). None when the kernel is unavailable or
@@ -271,7 +273,11 @@ def _native_attention(projected: Tensor, sources: Tensor, edges: Tensor | None,
         return None
     num_nodes, k = sources.shape
     width = projected.shape[1] // 4
-    out = projected.new_empty(num_nodes, width)
+    if out is None:
+        out = projected.new_empty(num_nodes, width)
+    elif out.shape != (num_nodes, width) or not native.usable(out):
+        raise ValueError(f"out must be a contiguous ({num_nodes}, {width}) float32 tensor, "
+                         f"got {tuple(out.shape)}")
     edge_dim = 0 if edges is None else edges.shape[-1]
     arguments = [native.pointer(t) for t in (projected, bias, sources, edges, edge_weight, out)]
     sizes = [ctypes.c_int64(v) for v in (num_nodes, k, heads, width // heads, edge_dim)]
@@ -329,8 +335,10 @@ def residual_update_(conv: TransformerConv, x: Tensor, table: NeighbourTable,
                          out=workspace.get("projected", (x.shape[0], weight.shape[0]), x))
     edge_weight = (None if edge_attr is None
                    else conv.lin_edge.weight.view(conv.heads, conv.out_channels, -1))
+    # The message lives only until the update below: one buffer serves every layer.
+    message_buffer = workspace.get("message", (x.shape[0], weight.shape[0] // 4), x)
     result = _native_attention(projected, table.sources, edges, edge_weight, conv.heads,
-                               statistics=norm is not None, bias=bias)
+                               statistics=norm is not None, bias=bias, out=message_buffer)
     if result is None:  # tensors the kernel cannot take (sizes beyond its limits)
         projected += bias
         message = _chunked_attention(projected, table.sources, edges, edge_weight, conv.heads,
