@@ -56,7 +56,7 @@ def profile_forward(n: int, variant: str, inputs: str, cache: Path, repeats: int
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[2048, 4096])
-    parser.add_argument("--variant", default="fast", choices=("fast", "compiled", "pyg"))
+    parser.add_argument("--variant", default="fast", choices=("fast", "torch", "compiled", "pyg"))
     parser.add_argument("--inputs", default="street", choices=("street", "random"))
     parser.add_argument("--cache", type=Path, default=Path("logs/bench/cache"))
     parser.add_argument("--repeats", type=int, default=2)
