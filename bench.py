@@ -89,6 +89,9 @@ TRAIN_MATCHERS = (("dynamicglue", "fast"), ("dynamicglue", "pyg"), ("lightglue",
 DEFAULT_SKIP = ("superglue:default@4096", "lightglue:full@4096", "kornia_lightglue:adaptive@4096")
 # The tuned-allocator rerun times these by default (the whole zoo twice would not fit 10 min).
 TUNED_MATCHERS = ("dynamicglue", "kornia_lightglue")
+# ... and not these variants (the reference and compiled paths are not what the allocator is
+# about, and the rerun must keep make bench near 10 minutes).
+TUNED_SKIP = ("dynamicglue:compiled", "dynamicglue:pyg", "kornia_lightglue:adaptive")
 COLUMNS = ("model", "variant", "device", "threads", "num_keypoints", "median_ms", "p10_ms",
            "p90_ms", "peak_mem_mb", "allocator")
 
@@ -712,6 +715,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.allocator == "both":
         tuned_out = out / "tuned"
         child_args = [*argv, "--allocator", "tuned", "--matchers", *args.tuned_matchers,
+                      "--skip", *args.skip, *TUNED_SKIP,
                       "--train-sizes", "--out", str(tuned_out)]  # later options win
         subprocess.run([sys.executable, __file__, *child_args],
                        env={**os.environ, **TUNED_ALLOCATOR_ENV}, check=True)
