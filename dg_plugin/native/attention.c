@@ -28,9 +28,6 @@
 #define MAX_HEADS 16
 #define MAX_EDGE 16
 #define MAX_CHANNELS 128
-#ifndef PREFETCH_AHEAD
-#define PREFETCH_AHEAD 1
-#endif
 
 static inline float dot(const float *a, const float *b, int64_t n) {
     float acc = 0.0f;
@@ -61,17 +58,6 @@ static int attention_rows(const float *projected, const float *bias, const int64
         const float *row_edges = edges ? edges + i * k * edge_dim : NULL;
         for (int64_t j = 0; j < k; ++j) {
             if (row_sources[j] < 0 || row_sources[j] >= num_nodes) return 2;
-        }
-        /* The rows are random L2 misses; asking for the next target's key/value rows now
-         * overlaps their latency with this target's arithmetic. */
-        if (i + PREFETCH_AHEAD < end) {
-            const int64_t *next = sources + (i + PREFETCH_AHEAD) * k;
-            for (int64_t j = 0; j < k; ++j) {
-                if (next[j] < 0 || next[j] >= num_nodes) continue;
-                const char *row = (const char *)(projected + next[j] * stride + width);
-                for (int64_t byte = 0; byte < 2 * width * (int64_t)sizeof(float); byte += 64)
-                    __builtin_prefetch(row + byte, 0, 3);
-            }
         }
         if (row_edges) {
             for (int64_t h = 0; h < heads; ++h) {
