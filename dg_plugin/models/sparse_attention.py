@@ -296,20 +296,18 @@ def _native_pair_norm_update(x: Tensor, message: Tensor, sums: Tensor, norm: Pai
     float64, :func:`_native_attention`), in one pass; False when the kernel is unavailable.
 
     PairNorm (``scale_individually=False``) is ``scale (m - mean) / sqrt(eps + mean_i |m_i -
-    mean|^2)``; the centred mean square is ``sum_i |m_i|^2 / N - |mean|^2``, in float64.
+    mean|^2)``; the kernel takes the centred mean square as ``sum_i |m_i|^2 / N - |mean|^2``,
+    in float64.
     """
     library = native.library("attention")
     if library is None or not native.usable(x, message):
         return False
     num_nodes, width = x.shape
-    mean = sums[:width] / num_nodes
-    centred = (sums[width] / num_nodes - mean.square().sum()).clamp_min(0.0)
-    alpha = float(norm.scale / math.sqrt(float(norm.eps + centred)))
-    mean32 = mean.to(torch.float32)
-    library.dg_pair_norm_update(native.pointer(x), native.pointer(message), native.pointer(mean32),
-                                ctypes.c_float(alpha), ctypes.c_int64(num_nodes),
-                                ctypes.c_int64(width), native.threads())
-    return True
+    status = library.dg_pair_norm_update(
+        native.pointer(x), native.pointer(message), native.pointer(sums),
+        ctypes.c_double(float(norm.scale)), ctypes.c_double(float(norm.eps)),
+        ctypes.c_int64(num_nodes), ctypes.c_int64(width), native.threads())
+    return status == 0
 
 
 def residual_update_(conv: TransformerConv, x: Tensor, table: NeighbourTable,

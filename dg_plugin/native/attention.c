@@ -171,9 +171,25 @@ int dg_attention_forward(const float *projected, const float *bias, const int64_
     return status;
 }
 
-/* x[i] += alpha (message[i] - mean) for all rows: the residual update with PairNorm. */
-void dg_pair_norm_update(float *x, const float *message, const float *mean, float alpha,
-                         int64_t num_nodes, int64_t width, int64_t max_threads) {
+/* x[i] += alpha (message[i] - mean) for all rows: the residual update with PairNorm of one
+ * graph (scale_individually=False). sums: (width + 1) doubles from dg_attention_forward, the
+ * column sums and the sum of squared row norms; mean = sums / N and alpha = scale /
+ * sqrt(eps + sum_i |m_i|^2 / N - |mean|^2) (the centred mean square, in double). Returns 3
+ * when out of memory. */
+int dg_pair_norm_update(float *x, const float *message, const double *sums, double scale,
+                        double eps, int64_t num_nodes, int64_t width, int64_t max_threads) {
+    if (num_nodes < 1) return 0;
+    float *mean = malloc((size_t)width * sizeof(float));
+    if (!mean) return 3;
+    double squares = 0.0;
+    for (int64_t c = 0; c < width; ++c) {
+        const double value = sums[c] / (double)num_nodes;
+        mean[c] = (float)value;
+        squares += value * value;
+    }
+    double centred = sums[width] / (double)num_nodes - squares;
+    centred = centred > 0.0 ? centred : 0.0;
+    const float alpha = (float)(scale / sqrt(eps + centred));
 #pragma omp parallel num_threads(dg_threads(num_nodes, 64, max_threads))
     {
         int64_t begin, end;
@@ -185,4 +201,6 @@ void dg_pair_norm_update(float *x, const float *message, const float *mean, floa
             for (int64_t c = 0; c < width; ++c) row[c] += alpha * (m[c] - mean[c]);
         }
     }
+    free(mean);
+    return 0;
 }
