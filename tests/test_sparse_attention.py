@@ -281,3 +281,25 @@ def test_dynamicglue_inference_kernels_give_pyg_matches(edge_features):
             torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=0)
         assert torch.equal(pred["matches0"], expected["matches0"])
         assert torch.equal(pred["matches1"], expected["matches1"])
+
+
+def test_reordered_table_gives_the_permuted_layer():
+    """Renumbering the nodes (spatial order) permutes the layer's output and nothing else."""
+    torch.manual_seed(6)
+    conv = TransformerConv(DIM, DIM // HEADS, heads=HEADS, edge_dim=EDGE_DIM).eval()
+    edge_index = regular_graph(50, 4, seed=5)
+    x, edge_attr = torch.randn(50, DIM), torch.randn(edge_index.shape[1], EDGE_DIM)
+    table = neighbour_table(edge_index, 50)
+    keypoints = torch.rand(50, 2) * 300
+    order = sparse_attention.spatial_order(keypoints, cell=50.0)
+    assert sorted(order.tolist()) == list(range(50))
+    rows = (keypoints[order, 1] // 50).tolist()
+    assert rows == sorted(rows)  # by rows of cells, then by x within a row
+    inverse = torch.empty_like(order)
+    inverse[order] = torch.arange(50)
+    reordered, reordered_attr = sparse_attention.reorder_table(table, order, inverse, edge_attr)
+    with torch.no_grad():
+        expected = conv(x, edge_index, edge_attr)
+        out = transformer_conv(conv, x[order], reordered, reordered_attr)
+    torch.testing.assert_close(out[inverse], expected, atol=1e-5, rtol=0)
+    assert sparse_attention.spatial_order(torch.empty(0, 2)).shape == (0,)

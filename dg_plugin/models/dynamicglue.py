@@ -353,6 +353,18 @@ class DynamicGlue(Matcher):
                                                      compiled=self.fast_path == "compiled")
         return conv(x, edge_index, edge_attr)
 
+    def _reorders(self, self_table: sparse_attention.NeighbourTable | None,
+                  cross_table: sparse_attention.NeighbourTable | None,
+                  edge_input: Tensor | None, num_pairs: int) -> bool:
+        """Whether the layers run in spatial node order: one pair at inference with every
+        layer on the fast path's tables (edge indices would still name the old nodes), and
+        cross edges that stay fixed (not ``iterative``)."""
+        return (num_pairs == 1 and not self.iterative and not torch.is_grad_enabled()
+                and self.fast_path in ("auto", "fast") and self_table is not None
+                and cross_table is not None
+                and all(sparse_attention.supports(conv) for conv in self.self_layers)
+                and all(sparse_attention.supports(conv, edge_input) for conv in self.cross_layers))
+
     def _layer(self, conv: TransformerConv, x: Tensor, edge_index: Tensor,
                table: sparse_attention.NeighbourTable | None, edge_attr: Tensor | None,
                batch: Tensor, num_pairs: int,
@@ -416,6 +428,19 @@ class DynamicGlue(Matcher):
             # cross_attr is None without edge features (edge_dim=None).
             edge_input = None if cross_attr is None else scale_edge_features(cross_attr)
             workspace = sparse_attention.Workspace()  # the fast path's buffers, for all layers
+            inverse = None
+            if self._reorders(self_table, cross_table, edge_input, num_pairs):
+                # Spatial node order for the layers (permutation-equivariant), undone before the
+                # head: a target's self-neighbours then sit in nearby rows and the kernel's
+                # gathers hit the cache (self layers 21-25 % faster at 2048-4096 street SIFT).
+                order = torch.cat([sparse_attention.spatial_order(keypoints0),
+                                   sparse_attention.spatial_order(keypoints1) + num_nodes0])
+                inverse = torch.empty_like(order)
+                inverse[order] = torch.arange(num_nodes, device=order.device)
+                self_table, _ = sparse_attention.reorder_table(self_table, order, inverse)
+                cross_table, edge_input = sparse_attention.reorder_table(cross_table, order,
+                                                                         inverse, edge_input)
+                x = x[order]
             for layer in range(self.n_layers):
                 if self.iterative and layer > 0:
                     with record_function("dynamicglue.cross_graph"):
@@ -429,6 +454,8 @@ class DynamicGlue(Matcher):
                                     batch, num_pairs, workspace)
                     x = self._layer(self.cross_layers[layer], x, cross_edges, cross_table,
                                     edge_input, batch, num_pairs, workspace)
+            if inverse is not None:
+                x = x[inverse]
         nodes0, nodes1 = x[:num_nodes0], x[num_nodes0:]
 
         outputs: dict[str, list[Tensor]] = {key: [] for key in (

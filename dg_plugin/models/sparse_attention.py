@@ -95,6 +95,28 @@ def neighbour_table(edge_index: Tensor, num_nodes: int) -> NeighbourTable | None
     return NeighbourTable(edge_index[0].index_select(0, order).reshape(num_nodes, k), order)
 
 
+def spatial_order(keypoints: Tensor, cell: float = 32.0) -> Tensor:
+    """A node order ``(N,)`` of one image's ``keypoints (N, 2)`` (x, y) pixels: by rows of
+    ``cell`` pixels, then by x. In that order a keypoint's nearest neighbours sit in nearby
+    rows of the node tensors, so the self layers' gathers hit the cache."""
+    if keypoints.shape[0] == 0:
+        return torch.empty(0, dtype=torch.long, device=keypoints.device)
+    return torch.argsort((keypoints[:, 1] // cell) * (keypoints[:, 0].abs().max() + 1)
+                         + keypoints[:, 0], stable=True)
+
+
+def reorder_table(table: NeighbourTable, order: Tensor, inverse: Tensor,
+                  edge_attr: Tensor | None = None) -> tuple[NeighbourTable, Tensor | None]:
+    """``table`` (and its ``edge_attr (E, F)``) for nodes renumbered so that new node ``p`` is
+    old node ``order[p]`` (``inverse[order[p]] = p``): node ``p`` receives from
+    ``inverse[sources[order[p]]]``; the edge features come back in table order."""
+    sources = inverse[table.sources[order]]
+    if edge_attr is None:
+        return NeighbourTable(sources, None), None
+    edges = table.edge_table(edge_attr)[order]
+    return NeighbourTable(sources, None), edges.reshape(-1, edges.shape[-1])
+
+
 def supports(conv: TransformerConv, edge_attr: Tensor | None = None) -> bool:
     """Whether :func:`transformer_conv` computes ``conv``'s function (else use ``conv`` itself)."""
     return (isinstance(conv, TransformerConv) and conv.concat and conv.root_weight
