@@ -303,3 +303,32 @@ def test_reordered_table_gives_the_permuted_layer():
         out = transformer_conv(conv, x[order], reordered, reordered_attr)
     torch.testing.assert_close(out[inverse], expected, atol=1e-5, rtol=0)
     assert sparse_attention.spatial_order(torch.empty(0, 2)).shape == (0,)
+
+
+@needs_native
+def test_dynamicglue_inference_runs_every_native_kernel(monkeypatch):
+    """One pair under no_grad takes the kernels everywhere (a silent fallback would keep the
+    results and lose the speed): every layer, both self kNNs, the cross top-k and the head."""
+    from dg_plugin import graph
+    from dg_plugin.native import head
+
+    calls = {"attention": [], "self_knn": [], "cross_topk": [], "head": []}
+
+    def spy(name, function):
+        def wrapped(*args, **kwargs):
+            result = function(*args, **kwargs)
+            calls[name].append(result is not None)
+            return result
+        return wrapped
+
+    monkeypatch.setattr(sparse_attention, "_native_attention",
+                        spy("attention", sparse_attention._native_attention))
+    monkeypatch.setattr(graph, "_native_self_knn", spy("self_knn", graph._native_self_knn))
+    monkeypatch.setattr(graph, "_native_cross_topk", spy("cross_topk", graph._native_cross_topk))
+    monkeypatch.setattr(head, "log_assignment_and_matches",
+                        spy("head", head.log_assignment_and_matches))
+    _, fast = models()
+    with torch.no_grad():
+        fast(points_pair(9, 80))
+    assert calls == {"attention": [True] * (2 * SMALL["n_layers"]), "self_knn": [True, True],
+                     "cross_topk": [True], "head": [True]}
