@@ -40,7 +40,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from datamodules.base import PairDataModule
-from datamodules.street import CachedFeatures, DEFAULT_FEATURES, SequenceLabels, StreetPairs, \
+from datamodules.street import CachedFeatures, SequenceLabels, StreetPairs, features_config, \
     config_key, label_paths
 from dg_plugin.depth import load_depth_file, make_depth_source, sanitize_depth
 from dg_plugin.io import write_atomic
@@ -308,13 +308,8 @@ class SequenceDataModule(PairDataModule):
         self.cache_root = Path(cache_dir) / self.dataset
         # CachedFeatures checks descriptor_dim (keeping it out of its cache key), so features
         # extracted for data=street are reused here.
-        features = dict(features or DEFAULT_FEATURES)
-        if descriptor_dim is not None:
-            if features.get("descriptor_dim", descriptor_dim) != descriptor_dim:
-                raise ValueError(f"data descriptor_dim {descriptor_dim} differs from the features "
-                                 f"config's descriptor_dim {features['descriptor_dim']}")
-            features["descriptor_dim"] = descriptor_dim
-        self.features_fn = CachedFeatures(features, Path(cache_dir) / "street" / "features")
+        self.features_fn = CachedFeatures(features_config(features, descriptor_dim),
+                                          Path(cache_dir) / "street" / "features")
         self.label_config = LabelConfig(match_px=match_px, unmatchable_px=unmatchable_px,
                                         interpolation=interpolation)
         self.depth_source = make_depth_source("sgbm") if depth == "sgbm" else FrameDepth()

@@ -50,6 +50,19 @@ SPLIT_SEED_OFFSET = {"train": 0, "val": 100_000, "test": 200_000}
 FEATURE_KEYS = ("keypoints", "descriptors", "keypoint_scores")
 # conf/features/sift.yaml, for a datamodule built without Hydra (same cache key).
 DEFAULT_FEATURES = {"name": "sift", "max_keypoints": 512, "root_sift": True}
+
+
+def features_config(features: Mapping[str, Any] | None,
+                    descriptor_dim: int | None) -> dict[str, Any]:
+    """The feature extractor config (default :data:`DEFAULT_FEATURES`) with the data's
+    ``descriptor_dim``, which must agree with the config's own when both are given."""
+    features = dict(features or DEFAULT_FEATURES)
+    if descriptor_dim is not None:
+        if features.get("descriptor_dim", descriptor_dim) != descriptor_dim:
+            raise ValueError(f"data descriptor_dim {descriptor_dim} differs from the features "
+                             f"config's descriptor_dim {features['descriptor_dim']}")
+        features["descriptor_dim"] = descriptor_dim
+    return features
 _CORRUPT = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
 
 
@@ -287,13 +300,8 @@ class StreetDataModule(PairDataModule):
                 raise ValueError(f"num_{split}_sequences must be in [0, 100000), got {count}")
         self.num_sequences = counts
         self.cache_root = Path(cache_dir) / "street"
-        features = dict(features or DEFAULT_FEATURES)
-        if descriptor_dim is not None:
-            if features.get("descriptor_dim", descriptor_dim) != descriptor_dim:
-                raise ValueError(f"data descriptor_dim {descriptor_dim} differs from the features "
-                                 f"config's descriptor_dim {features['descriptor_dim']}")
-            features["descriptor_dim"] = descriptor_dim
-        self.features_fn = CachedFeatures(features, self.cache_root / "features")
+        self.features_fn = CachedFeatures(features_config(features, descriptor_dim),
+                                          self.cache_root / "features")
         self.label_config = LabelConfig(match_px=match_px, unmatchable_px=unmatchable_px,
                                         interpolation=interpolation,
                                         moving=MovingConfig(**dict(moving or {})))

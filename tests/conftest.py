@@ -58,14 +58,23 @@ def compose_train(overrides: list[str], output_dir: Path) -> DictConfig:
     # (street) renders and labels images, so a test only gets it by asking for it.
     if not any(o.lstrip("+~").startswith(("data=", "experiment=")) for o in overrides):
         overrides = ["data=points", *overrides]
+    return compose_config("train", overrides, output_dir, data_dir=output_dir / "data")
+
+
+def compose_config(config_name: str, overrides: list[str], output_dir: Path,
+                   **paths: Path) -> DictConfig:
+    """Compose ``conf/<config_name>.yaml`` with ``overrides`` as its script would, with the
+    run's paths in ``output_dir`` (plus any ``paths.<name>`` given), and register it as the
+    current Hydra config."""
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose(config_name="train", overrides=overrides, return_hydra_config=True)
+        cfg = compose(config_name=config_name, overrides=overrides, return_hydra_config=True)
     with open_dict(cfg):
         cfg.paths.root_dir = str(ROOT)
         cfg.paths.output_dir = str(output_dir)
         cfg.paths.log_dir = str(output_dir / "logs")
-        cfg.paths.data_dir = str(output_dir / "data")
+        for name, path in paths.items():
+            cfg.paths[name] = str(path)
         cfg.hydra.runtime.output_dir = str(output_dir)
         cfg.hydra.job.num = 0
     HydraConfig().set_config(cfg)

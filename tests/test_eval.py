@@ -11,14 +11,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
-from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig
 
 from dg_plugin.metrics import pose_auc
 from eval import evaluate, load_module, resolve_checkpoint
-from tests.conftest import CONF_DIR, ROOT, SMALL_DATA, SMALL_DG, compose_train
+from tests.conftest import ROOT, SMALL_DATA, SMALL_DG, compose_config, compose_train
 from train import train
 
 EVAL_DATA = ["data=points", "data.num_test=8", "data.batch_size=4", "data.num_points=60"]
@@ -26,17 +24,7 @@ EVAL_DATA = ["data=points", "data.num_test=8", "data.batch_size=4", "data.num_po
 
 def compose_eval(overrides: list[str], output_dir: Path) -> DictConfig:
     """Compose conf/eval.yaml like ``python eval.py <overrides>``, writing into output_dir."""
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose(config_name="eval", overrides=overrides, return_hydra_config=True)
-    with open_dict(cfg):
-        cfg.paths.root_dir = str(ROOT)
-        cfg.paths.output_dir = str(output_dir)
-        cfg.paths.log_dir = str(output_dir / "logs")
-        cfg.hydra.runtime.output_dir = str(output_dir)
-        cfg.hydra.job.num = 0
-    HydraConfig().set_config(cfg)
-    return cfg
+    return compose_config("eval", overrides, output_dir)
 
 
 @pytest.fixture(autouse=True)

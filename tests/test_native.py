@@ -41,15 +41,6 @@ def test_disabled_by_environment(fresh, monkeypatch):
     assert not os.listdir(fresh)
 
 
-def test_parallel_rows_covers_every_row_once():
-    seen = []
-    native.parallel_rows(1000, lambda begin, end: seen.extend(range(begin, end)), min_rows=10)
-    assert sorted(seen) == list(range(1000))
-    seen.clear()
-    native.parallel_rows(5, lambda begin, end: seen.extend(range(begin, end)))
-    assert seen == list(range(5))
-
-
 def test_disabled_block_turns_kernels_off_and_back_on(monkeypatch):
     monkeypatch.delenv("DG_NATIVE", raising=False)
     with native.disabled():

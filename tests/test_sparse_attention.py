@@ -27,6 +27,16 @@ def regular_graph(num_nodes, k, seed=0, shuffle=True):
     return edge_index
 
 
+def conv_on_graph(seed, num_nodes, k, graph_seed):
+    """An eval-mode ``TransformerConv`` with edge features (weights from ``seed``), a random
+    regular graph, node and edge features, and the graph's table."""
+    torch.manual_seed(seed)
+    conv = TransformerConv(DIM, DIM // HEADS, heads=HEADS, edge_dim=EDGE_DIM).eval()
+    edge_index = regular_graph(num_nodes, k, seed=graph_seed)
+    x, edge_attr = torch.randn(num_nodes, DIM), torch.randn(edge_index.shape[1], EDGE_DIM)
+    return conv, edge_index, x, edge_attr, neighbour_table(edge_index, num_nodes)
+
+
 @pytest.mark.parametrize("edge_dim", [None, EDGE_DIM])
 @pytest.mark.parametrize("shuffle", [False, True])
 def test_fast_conv_matches_pyg_outputs_and_gradients(edge_dim, shuffle):
@@ -81,11 +91,7 @@ def test_one_workspace_serves_layers_of_different_shapes_without_bias():
 
 def test_unchunked_inference_form_matches_pyg():
     """The whole-graph inference form (CUDA, autocast and the compiled path use it)."""
-    torch.manual_seed(3)
-    conv = TransformerConv(DIM, DIM // HEADS, heads=HEADS, edge_dim=EDGE_DIM).eval()
-    edge_index = regular_graph(45, 5, seed=9)
-    x, edge_attr = torch.randn(45, DIM), torch.randn(edge_index.shape[1], EDGE_DIM)
-    table = neighbour_table(edge_index, 45)
+    conv, edge_index, x, edge_attr, table = conv_on_graph(3, 45, 5, graph_seed=9)
     with torch.no_grad():
         weight, bias = sparse_attention._fused_projection(conv)
         out = sparse_attention._dense_attention(
@@ -285,11 +291,7 @@ def test_dynamicglue_inference_kernels_give_pyg_matches(edge_features):
 
 def test_reordered_table_gives_the_permuted_layer():
     """Renumbering the nodes (spatial order) permutes the layer's output and nothing else."""
-    torch.manual_seed(6)
-    conv = TransformerConv(DIM, DIM // HEADS, heads=HEADS, edge_dim=EDGE_DIM).eval()
-    edge_index = regular_graph(50, 4, seed=5)
-    x, edge_attr = torch.randn(50, DIM), torch.randn(edge_index.shape[1], EDGE_DIM)
-    table = neighbour_table(edge_index, 50)
+    conv, edge_index, x, edge_attr, table = conv_on_graph(6, 50, 4, graph_seed=5)
     keypoints = torch.rand(50, 2) * 300
     order = sparse_attention.spatial_order(keypoints, cell=50.0)
     assert sorted(order.tolist()) == list(range(50))

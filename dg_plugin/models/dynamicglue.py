@@ -128,11 +128,16 @@ class AssignmentHead(nn.Module):
         self.matchability = nn.Linear(dim, 1)
         self.scale = 1.0 / math.sqrt(dim)
 
-    def scores(self, nodes0: Tensor, nodes1: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``nodes0 (N, d)``, ``nodes1 (M, d)`` -> similarity ``S (N, M)`` and the
-        matchability logits ``(N,)``, ``(M,)``."""
+    def scores(self, nodes0: Tensor, nodes1: Tensor, out: Tensor | None = None
+               ) -> tuple[Tensor, Tensor, Tensor]:
+        """``nodes0 (N, d)``, ``nodes1 (M, d)`` -> similarity ``S (N, M)`` (written into
+        ``out``, an ``(N, M)`` matrix or block of one, when given) and the matchability logits
+        ``(N,)``, ``(M,)``."""
         # scale folded into one (N, d) operand: one pass less over the (N, M) product
-        scores = (self.projection(nodes0) * self.scale) @ self.projection(nodes1).T
+        projected0 = self.projection(nodes0) * self.scale
+        projected1 = self.projection(nodes1).T
+        scores = (projected0 @ projected1 if out is None
+                  else torch.mm(projected0, projected1, out=out))
         logits0 = self.matchability(nodes0).squeeze(-1)
         logits1 = self.matchability(nodes1).squeeze(-1)
         return scores, logits0, logits1
@@ -156,10 +161,7 @@ class AssignmentHead(nn.Module):
             # kernel turns it into log P in place: one (N, M) allocation, not two.
             n, m = nodes0.shape[0], nodes1.shape[0]
             out = nodes0.new_empty(n + 1, m + 1) if out is None else out
-            scores = torch.mm(self.projection(nodes0) * self.scale,
-                              self.projection(nodes1).T, out=out[:n, :m])
-            logits0 = self.matchability(nodes0).squeeze(-1)
-            logits1 = self.matchability(nodes1).squeeze(-1)
+            scores, logits0, logits1 = self.scores(nodes0, nodes1, out=out[:n, :m])
             fused = native_head.log_assignment_and_matches(scores, logits0, logits1, threshold,
                                                            out=out)
             if fused is not None:

@@ -336,40 +336,54 @@ def residual_update_(conv: TransformerConv, x: Tensor, table: NeighbourTable,
                      edge_attr: Tensor | None, norm: PairNorm | None,
                      workspace: Workspace | None = None) -> Tensor:
     """``x + PairNorm(conv(x))`` (``x + conv(x)`` without ``norm``) for ONE graph (PairNorm
-    over all nodes), written into ``x`` where the native kernel runs (inference, CPU float32),
-    otherwise a new tensor. Returns the updated ``x``.
+    over all nodes), written into ``x`` where the native kernel runs (inference, CPU float32;
+    also without ``norm`` on the chunked CPU path), otherwise a new tensor. Returns the
+    updated ``x``.
 
     The kernel gathers PairNorm's statistics while it writes the messages, so the normalisation
     and the residual add are one more pass instead of PairNorm's five.
     """
     fused = ((norm is None or not norm.scale_individually) and not torch.is_grad_enabled()
              and x.device.type == "cpu" and x.dtype == torch.float32
-             and not torch.is_autocast_enabled("cpu") and native.library("attention") is not None)
+             and not torch.is_autocast_enabled("cpu"))
     if not fused:
         message = transformer_conv(conv, x, table, edge_attr, workspace=workspace)
         return x + (message if norm is None else norm(message))
     workspace = Workspace() if workspace is None else workspace
+    # The message lives only until the update below: one buffer serves every layer.
+    message, sums = _cpu_message(conv, x, table, edge_attr, workspace, statistics=norm is not None,
+                                 out=workspace.get("message", (x.shape[0], conv.heads
+                                                               * conv.out_channels), x))
+    if norm is None:
+        return x.add_(message)
+    if sums is not None and _native_pair_norm_update(x, message, sums, norm):
+        return x
+    return x + norm(message)
+
+
+def _cpu_message(conv: TransformerConv, x: Tensor, table: NeighbourTable,
+                 edge_attr: Tensor | None, workspace: Workspace,
+                 chunk_size: int = CHUNK_SIZE, use_native: bool = True,
+                 statistics: bool = False, out: Tensor | None = None
+                 ) -> tuple[Tensor, Tensor | None]:
+    """The layer's message on the CPU without autograd: one projection GEMM into the
+    workspace, then the fused kernel (:func:`_native_attention`, into ``out`` when given) or,
+    where it does not run, the chunked form. Also returns the kernel's PairNorm sums when
+    ``statistics`` and the kernel ran, else None."""
     edges = None if edge_attr is None else table.edge_table(edge_attr)
+    edge_weight = (None if edge_attr is None
+                   else conv.lin_edge.weight.view(conv.heads, conv.out_channels, -1))
     weight, bias = _fused_projection(conv)
     projected = torch.mm(x, weight.T,
                          out=workspace.get("projected", (x.shape[0], weight.shape[0]), x))
-    edge_weight = (None if edge_attr is None
-                   else conv.lin_edge.weight.view(conv.heads, conv.out_channels, -1))
-    # The message lives only until the update below: one buffer serves every layer.
-    message_buffer = workspace.get("message", (x.shape[0], weight.shape[0] // 4), x)
-    result = _native_attention(projected, table.sources, edges, edge_weight, conv.heads,
-                               statistics=norm is not None, bias=bias, out=message_buffer)
-    if result is None:  # tensors the kernel cannot take (sizes beyond its limits)
-        projected += bias
-        message = _chunked_attention(projected, table.sources, edges, edge_weight, conv.heads,
-                                     CHUNK_SIZE, workspace)
-        return x + (message if norm is None else norm(message))
-    if norm is None:
-        return x.add_(result)
-    message, sums = result
-    if not _native_pair_norm_update(x, message, sums, norm):
-        return x + norm(message)
-    return x
+    if use_native:
+        result = _native_attention(projected, table.sources, edges, edge_weight, conv.heads,
+                                   statistics=statistics, bias=bias, out=out)
+        if result is not None:
+            return result if statistics else (result, None)
+    projected += bias
+    return _chunked_attention(projected, table.sources, edges, edge_weight, conv.heads,
+                              chunk_size, workspace), None
 
 
 _compiled: dict[str, Callable[..., Tensor]] = {}
@@ -416,14 +430,4 @@ def transformer_conv(conv: TransformerConv, x: Tensor, table: NeighbourTable,
         return _dense_attention(torch.addmm(bias, x, weight.T), table.sources, edges,
                                 edge_weight, conv.heads)
     workspace = Workspace() if workspace is None else workspace
-    projected = torch.addmm(bias, x, weight.T,
-                            out=workspace.get("projected", (x.shape[0], weight.shape[0]), x))
-    if use_native and native.library("attention") is not None:
-        projected = torch.mm(x, weight.T, out=projected)
-        out = _native_attention(projected, table.sources, edges, edge_weight, conv.heads,
-                                bias=bias)
-        if out is not None:
-            return out
-        projected += bias
-    return _chunked_attention(projected, table.sources, edges, edge_weight, conv.heads,
-                              chunk_size, workspace)
+    return _cpu_message(conv, x, table, edge_attr, workspace, chunk_size, use_native)[0]

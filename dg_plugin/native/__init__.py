@@ -24,7 +24,6 @@ the copy PyTorch has already loaded, so they run on PyTorch's own OpenMP threads
 on a small CPU: after a GEMM PyTorch's workers spin for a while waiting for more work, and a
 kernel run on a second pool of threads (Python threads, say) had to share the cores with them.
 On 2 cores that made the attention kernel 1.9x slower after a GEMM (6.6 instead of 3.5 ms).
-:func:`parallel_rows` remains for kernels that take a row range from Python.
 """
 
 from __future__ import annotations
@@ -38,9 +37,8 @@ import subprocess
 import tempfile
 import threading
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterator
 
 import torch
 from torch import Tensor
@@ -50,10 +48,6 @@ FLAGS = ("-O3", "-march=native", "-fopenmp", "-fPIC", "-shared", "-std=c11")
 
 _lock = threading.Lock()
 _libraries: dict[str, ctypes.CDLL | None] = {}
-_pool: ThreadPoolExecutor | None = None
-_pool_size = 0
-
-
 _disabled_depth = 0
 
 
@@ -162,24 +156,3 @@ def pointer(tensor: Tensor | None) -> ctypes.c_void_p:
 def threads() -> ctypes.c_int64:
     """PyTorch's intra-op thread count, as the kernels' ``max_threads`` argument."""
     return ctypes.c_int64(torch.get_num_threads())
-
-
-def parallel_rows(num_rows: int, run: Callable[[int, int], None], min_rows: int = 64) -> None:
-    """Call ``run(begin, end)`` on consecutive ranges covering ``[0, num_rows)``, in parallel over
-    ``torch.get_num_threads()`` threads (one range per thread; fewer for small inputs)."""
-    global _pool, _pool_size
-    threads = max(1, min(torch.get_num_threads(), num_rows // max(min_rows, 1)))
-    if threads == 1:
-        run(0, num_rows)
-        return
-    with _lock:
-        if _pool is None or _pool_size < threads:
-            if _pool is not None:
-                _pool.shutdown(wait=False)
-            _pool, _pool_size = ThreadPoolExecutor(threads, "dg-native"), threads
-        pool = _pool
-    bounds = [num_rows * t // threads for t in range(threads + 1)]
-    futures = [pool.submit(run, bounds[t], bounds[t + 1]) for t in range(1, threads)]
-    run(bounds[0], bounds[1])
-    for future in futures:
-        future.result()
