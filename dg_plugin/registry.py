@@ -31,6 +31,8 @@ _DATAMODULES: dict[str, Any] = {
     "hilti": "datamodules.hilti:HiltiDataModule",
     "waymo": "datamodules.waymo:WaymoDataModule",
     "folder": "datamodules.folder:FolderDataModule",
+    "homography": "datamodules.homography:HomographyDataModule",
+    "hpatches": "datamodules.hpatches:HPatchesDataModule",
 }
 _entry_points_loaded = False
 
