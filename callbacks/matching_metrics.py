@@ -28,6 +28,10 @@ class MatchingMetrics(pl.Callback):
     ``stage`` ``val`` or ``test``; the last aggregate of a stage stays in ``self.metrics[stage]``.
     The sanity check is aggregated (so that a broken batch fails early) but not logged.
 
+    Batches that carry ``H_0to1`` (homography pairs, e.g. ``data=homography`` / ``hpatches``)
+    are scored by the estimated homography instead of a pose: ``{stage}/h_auc@1/3/5`` are
+    logged and the pose AUCs are absent when no pair of the stage has a pose.
+
     When a step also returns ``matcher_seconds`` (the matcher's forward time on the batch, as
     :class:`dg_plugin.lit_module.MatcherModule` does), ``{stage}/ms_per_pair`` is logged too: the
     summed time over the split divided by its pairs, in milliseconds.
@@ -36,10 +40,14 @@ class MatchingMetrics(pl.Callback):
     ``output_dir`` is set, writes atomically ``{output_dir}/metrics.json`` (the ``test/...`` metrics
     plus ``model`` and ``data``) and ``{output_dir}/test_pairs.csv`` (one row per test pair, in
     loader order: its label file or name and every value of :func:`dg_plugin.metrics.pair_statistics`, pose
-    errors in degrees with ``inf`` for a failed estimate), which the comparison plots read.
+    errors in degrees with ``inf`` for a failed estimate; homography pairs fill
+    ``homography_error`` in pixels and leave the pose columns empty), which the comparison plots
+    read.
 
     Args:
         ransac_px: RANSAC threshold in pixels for the relative-pose estimate.
+        homography_ransac_px: RANSAC reprojection threshold in pixels for the homography
+            estimate of homography pairs.
         output_dir: where ``metrics.json`` goes; None writes no file.
         model_name: ``model`` entry of ``metrics.json``; None uses the LightningModule's class name.
         data_name: ``data`` entry of ``metrics.json``; None uses the datamodule's class name.
@@ -51,11 +59,15 @@ class MatchingMetrics(pl.Callback):
         output_dir: str | None = None,
         model_name: str | None = None,
         data_name: str | None = None,
+        homography_ransac_px: float = 3.0,
     ) -> None:
         super().__init__()
         if ransac_px <= 0:
             raise ValueError(f"ransac_px must be positive, got {ransac_px}")
+        if homography_ransac_px <= 0:
+            raise ValueError(f"homography_ransac_px must be positive, got {homography_ransac_px}")
         self.ransac_px = float(ransac_px)
+        self.homography_ransac_px = float(homography_ransac_px)
         self.output_dir = output_dir
         self.model_name = model_name
         self.data_name = data_name
@@ -73,7 +85,8 @@ class MatchingMetrics(pl.Callback):
                 f"optionally 'batch'), got {type(outputs).__name__}"
             )
         pair_batch = outputs.get("batch", batch)
-        stats = batch_statistics(outputs["pred"], pair_batch, self.ransac_px)
+        stats = batch_statistics(outputs["pred"], pair_batch, self.ransac_px,
+                                 self.homography_ransac_px)
         names = pair_names(pair_batch, len(stats))
         for name, pair in zip(names, stats):
             pair["pair"] = name
@@ -177,7 +190,7 @@ def pair_names(batch: Mapping[str, Any], num_pairs: int) -> list[str]:
 PAIR_COLUMNS = ("pair", "pose_error", "rotation_error", "translation_error", "rotation_only",
                 "num_keypoints0", "num_keypoints1", "num_matches", "num_correct",
                 "num_moving_matches", "num_moving0", "num_moving1", "num_matched_moving0",
-                "num_matched_moving1")
+                "num_matched_moving1", "homography_error")
 """Columns of ``test_pairs.csv``, in order."""
 
 

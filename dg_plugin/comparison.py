@@ -95,7 +95,9 @@ def read_run(folder: str | Path) -> Run:
     if pairs_path.is_file():
         with open(pairs_path, newline="") as f:
             try:
-                pose_errors = [float(row["pose_error"]) for row in csv.DictReader(f)]
+                # Homography pairs have no pose: their pose_error cell is empty.
+                pose_errors = [float(row["pose_error"]) for row in csv.DictReader(f)
+                               if row["pose_error"] != ""]
             except (KeyError, ValueError, TypeError) as error:
                 raise ValueError(f"{pairs_path} has no readable pose_error column "
                                  f"({error})") from error

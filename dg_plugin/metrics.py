@@ -8,6 +8,13 @@ The functions work in three steps so that a callback can gather plain numbers ac
    :mod:`dg_plugin.batching`.
 3. :func:`aggregate` pools a list of such dicts over a split into the reported numbers.
 
+Pairs related by a homography (a batch with ``H_0to1 (B, 3, 3)``, no ``K`` / ``T_0to1``) go
+through :func:`homography_pair_statistics` instead: the homography estimated from the matches is
+scored by its mean corner error (SuperGlue / LightGlue's HPatches protocol) and a match is
+correct when its transfer error under the true homography is below
+:data:`HOMOGRAPHY_CORRECT_PX`. Their AUCs are reported as ``h_auc@1/3/5`` (pixels), and the pose
+AUCs only over the pairs that have a pose.
+
 Conventions:
     - Keypoints are pixel coordinates (x, y); ``K`` maps camera coordinates to pixels.
     - ``T_0to1`` maps camera-0 to camera-1 coordinates: ``X_cam1 = R @ X_cam0 + t``.
@@ -45,6 +52,15 @@ MIN_MATCHES_FOR_POSE = 5
 
 AUC_THRESHOLDS = (5.0, 10.0, 20.0)
 """Pose-error thresholds (degrees) of the reported AUCs."""
+
+HOMOGRAPHY_AUC_THRESHOLDS = (1.0, 3.0, 5.0)
+"""Corner-error thresholds (pixels) of the reported homography AUCs."""
+
+HOMOGRAPHY_CORRECT_PX = 3.0
+"""Transfer error (pixels, under the true homography) below which a match is correct."""
+
+MIN_MATCHES_FOR_HOMOGRAPHY = 4
+"""A homography needs at least this many matches."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -241,26 +257,11 @@ def pair_statistics(
     _check_shape("K1", K1, (3, 3))
     _check_shape("T_0to1", T_0to1, (4, 4))
     num_keypoints0, num_keypoints1 = kpts0.shape[0], kpts1.shape[0]
-    moving0 = (
-        torch.zeros(num_keypoints0, dtype=torch.bool)
-        if moving0 is None
-        else torch.as_tensor(moving0).detach().cpu().bool()
-    )
-    moving1 = (
-        torch.zeros(num_keypoints1, dtype=torch.bool)
-        if moving1 is None
-        else torch.as_tensor(moving1).detach().cpu().bool()
-    )
+    moving0 = _moving_flags(moving0, num_keypoints0)
+    moving1 = _moving_flags(moving1, num_keypoints1)
     _check_shape("moving0", moving0, (num_keypoints0,))
     _check_shape("moving1", moving1, (num_keypoints1,))
-    if matches0.numel() and (matches0.min() < -1 or matches0.max() >= num_keypoints1):
-        raise ValueError(
-            f"matches0 holds values outside [-1, {num_keypoints1}) for a pair with "
-            f"{num_keypoints1} keypoints in image 1"
-        )
-
-    index0 = torch.nonzero(matches0 >= 0).flatten()
-    index1 = matches0[index0]
+    index0, index1 = _matched_indices(matches0, num_keypoints1)
     matched_kpts0, matched_kpts1 = kpts0[index0], kpts1[index1]
     num_correct = int((match_errors(matched_kpts0, matched_kpts1, K0, K1, T_0to1)
                        < EPIPOLAR_THRESHOLD).sum())
@@ -279,18 +280,26 @@ def pair_statistics(
     else:
         pose_error = max(rotation_error, translation_error)
 
-    matched_moving1 = torch.zeros(num_keypoints1, dtype=torch.bool)
-    matched_moving1[index1] = True
-    matched_moving1 &= moving1
     return {
         "pose_error": float(pose_error),
         "rotation_error": float(rotation_error),
         "translation_error": float(translation_error),
         "rotation_only": bool(rotation_only),
-        "num_keypoints0": int(num_keypoints0),
-        "num_keypoints1": int(num_keypoints1),
+        **_match_counts(index0, index1, num_correct, moving0, moving1),
+    }
+
+
+def _match_counts(index0: Tensor, index1: Tensor, num_correct: int, moving0: Tensor,
+                  moving1: Tensor) -> dict[str, int]:
+    """Keypoint, match and moving-object counts of one pair (see :func:`pair_statistics`)."""
+    matched_moving1 = torch.zeros(moving1.shape[0], dtype=torch.bool)
+    matched_moving1[index1] = True
+    matched_moving1 &= moving1
+    return {
+        "num_keypoints0": int(moving0.shape[0]),
+        "num_keypoints1": int(moving1.shape[0]),
         "num_matches": int(index0.numel()),
-        "num_correct": num_correct,
+        "num_correct": int(num_correct),
         "num_moving_matches": int((moving0[index0] | moving1[index1]).sum()),
         "num_moving0": int(moving0.sum()),
         "num_moving1": int(moving1.sum()),
@@ -299,20 +308,148 @@ def pair_statistics(
     }
 
 
+def _moving_flags(moving: Tensor | None, count: int) -> Tensor:
+    if moving is None:
+        return torch.zeros(count, dtype=torch.bool)
+    return torch.as_tensor(moving).detach().cpu().bool()
+
+
+def _matched_indices(matches0: Tensor, num_keypoints1: int) -> tuple[Tensor, Tensor]:
+    if matches0.numel() and (matches0.min() < -1 or matches0.max() >= num_keypoints1):
+        raise ValueError(
+            f"matches0 holds values outside [-1, {num_keypoints1}) for a pair with "
+            f"{num_keypoints1} keypoints in image 1"
+        )
+    index0 = torch.nonzero(matches0 >= 0).flatten()
+    return index0, matches0[index0]
+
+
+# ----------------------------------------------------------------------------------------------
+# Homography pairs
+# ----------------------------------------------------------------------------------------------
+
+
+def warp_keypoints(H: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``points (N, 2)`` pixels (x, y) moved by ``H (3, 3)``; ``(N, 2)`` float64."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    homogeneous = np.concatenate([points, np.ones((len(points), 1))], 1) @ np.asarray(
+        H, dtype=np.float64).T
+    return homogeneous[:, :2] / homogeneous[:, 2:]
+
+
+def homography_corner_error(H_est: np.ndarray, H_gt: np.ndarray,
+                            image_size: Sequence[float]) -> float:
+    """Mean distance in pixels between the four corners of image 0 moved by ``H_est`` and by
+    ``H_gt`` (both ``(3, 3)``, image 0 -> image 1).
+
+    The corners are (0, 0), (W, 0), (W, H), (0, H) of ``image_size`` (W, H), as in glue-factory's
+    HPatches evaluation (SuperGlue's uses W - 1, H - 1: a sub-pixel difference).
+    """
+    width, height = float(image_size[0]), float(image_size[1])
+    corners = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
+    distances = np.linalg.norm(warp_keypoints(H_est, corners) - warp_keypoints(H_gt, corners),
+                               axis=1)
+    return float(distances.mean())
+
+
+def estimate_homography(kpts0: Tensor, kpts1: Tensor, ransac_px: float = 3.0
+                        ) -> np.ndarray | None:
+    """``H (3, 3)`` with ``x1 ~ H x0`` from matched keypoints by ``cv2.findHomography`` (RANSAC).
+
+    Args:
+        kpts0: ``(M, 2)`` matched keypoints in image 0, pixels (x, y).
+        kpts1: ``(M, 2)`` their partners in image 1.
+        ransac_px: RANSAC reprojection threshold in pixels.
+
+    Returns:
+        The homography, or None with fewer than :data:`MIN_MATCHES_FOR_HOMOGRAPHY` matches or
+        when OpenCV finds none.
+    """
+    if kpts0.shape[0] < MIN_MATCHES_FOR_HOMOGRAPHY:
+        return None
+    points0 = torch.as_tensor(kpts0).to(torch.float64).numpy()
+    points1 = torch.as_tensor(kpts1).to(torch.float64).numpy()
+    try:
+        H, _ = cv2.findHomography(points0, points1, cv2.RANSAC, ransacReprojThreshold=ransac_px,
+                                  maxIters=10000, confidence=0.9999)
+    except cv2.error:
+        return None
+    if H is None or H.shape != (3, 3) or not np.isfinite(H).all():
+        return None
+    return H
+
+
+def homography_pair_statistics(
+    kpts0: Tensor,
+    kpts1: Tensor,
+    matches0: Tensor,
+    H_0to1: Tensor,
+    image_size0: Sequence[float] | Tensor,
+    moving0: Tensor | None = None,
+    moving1: Tensor | None = None,
+    ransac_px: float = 3.0,
+) -> dict[str, Any]:
+    """Statistics of one homography pair's predicted matches, as plain python numbers.
+
+    Args:
+        kpts0: ``(N, 2)`` keypoints of image 0, pixels (x, y).
+        kpts1: ``(M, 2)`` keypoints of image 1.
+        matches0: ``(N,)`` index into ``kpts1`` for each keypoint of image 0, -1 = unmatched.
+        H_0to1: ``(3, 3)`` ground-truth homography, ``x1 ~ H_0to1 x0``.
+        image_size0: (W, H) of image 0, whose corners score the estimate.
+        moving0, moving1: ``(N,)`` / ``(M,)`` bool; None = nothing moves.
+        ransac_px: RANSAC reprojection threshold of :func:`estimate_homography`, pixels.
+
+    Returns:
+        ``homography_error`` (:func:`homography_corner_error` in pixels; inf when no homography
+        can be estimated) and the counts of :func:`pair_statistics` (``num_keypoints0``, ...,
+        ``num_correct``: matches within :data:`HOMOGRAPHY_CORRECT_PX` of the true transfer).
+    """
+    kpts0 = torch.as_tensor(kpts0).detach().cpu()
+    kpts1 = torch.as_tensor(kpts1).detach().cpu()
+    matches0 = torch.as_tensor(matches0).detach().cpu().long()
+    H_0to1 = torch.as_tensor(H_0to1).detach().cpu().to(torch.float64)
+    _check_shape("kpts0", kpts0, (None, 2))
+    _check_shape("kpts1", kpts1, (None, 2))
+    _check_shape("matches0", matches0, (kpts0.shape[0],))
+    _check_shape("H_0to1", H_0to1, (3, 3))
+    moving0 = _moving_flags(moving0, kpts0.shape[0])
+    moving1 = _moving_flags(moving1, kpts1.shape[0])
+    _check_shape("moving0", moving0, (kpts0.shape[0],))
+    _check_shape("moving1", moving1, (kpts1.shape[0],))
+    index0, index1 = _matched_indices(matches0, kpts1.shape[0])
+    matched_kpts0, matched_kpts1 = kpts0[index0], kpts1[index1]
+    H_gt = H_0to1.numpy()
+    transfer = np.linalg.norm(warp_keypoints(H_gt, matched_kpts0.numpy())
+                              - matched_kpts1.to(torch.float64).numpy(), axis=1)
+    num_correct = int((transfer < HOMOGRAPHY_CORRECT_PX).sum())
+    H_est = estimate_homography(matched_kpts0, matched_kpts1, ransac_px)
+    size = torch.as_tensor(image_size0).tolist()
+    error = math.inf if H_est is None else homography_corner_error(H_est, H_gt, size)
+    return {"homography_error": float(error),
+            **_match_counts(index0, index1, num_correct, moving0, moving1)}
+
+
 def batch_statistics(
-    pred: dict[str, Any], batch: dict[str, Any], ransac_px: float = 1.0
+    pred: dict[str, Any], batch: dict[str, Any], ransac_px: float = 1.0,
+    homography_ransac_px: float = 3.0,
 ) -> list[dict[str, Any]]:
-    """:func:`pair_statistics` for every pair of a batch.
+    """:func:`pair_statistics` for every pair of a batch, or :func:`homography_pair_statistics`
+    when the batch carries ``H_0to1``.
 
     Args:
         pred: matcher output with ``matches0 (N_total,)``, indices local to each pair.
         batch: a batch from :func:`dg_plugin.batching.collate_pairs` with ``keypoints0/1``,
-            ``ptr0/1``, ``K0/K1 (B, 3, 3)``, ``T_0to1 (B, 4, 4)`` and optionally ``moving0/1``.
-        ransac_px: RANSAC threshold in pixels.
+            ``ptr0/1``, ``K0/K1 (B, 3, 3)``, ``T_0to1 (B, 4, 4)`` (or ``H_0to1 (B, 3, 3)`` and
+            ``image_size0 (B, 2)``) and optionally ``moving0/1``.
+        ransac_px: RANSAC threshold in pixels of the relative pose.
+        homography_ransac_px: RANSAC reprojection threshold in pixels of the homography.
 
     Returns:
         One statistics dict per pair, in batch order.
     """
+    if "H_0to1" in batch:
+        return _homography_batch_statistics(pred, batch, homography_ransac_px)
     for key in ("keypoints0", "keypoints1", "ptr0", "ptr1", "K0", "K1", "T_0to1"):
         if key not in batch:
             raise ValueError(f"batch has no '{key}', which the matching metrics need")
@@ -342,6 +479,29 @@ def batch_statistics(
             )
         )
     return stats
+
+
+def _homography_batch_statistics(pred: dict[str, Any], batch: dict[str, Any],
+                                 ransac_px: float) -> list[dict[str, Any]]:
+    for key in ("keypoints0", "keypoints1", "ptr0", "ptr1", "H_0to1", "image_size0"):
+        if key not in batch:
+            raise ValueError(f"batch has no '{key}', which the homography metrics need")
+    if "matches0" not in pred:
+        raise ValueError("pred has no 'matches0', which the matching metrics need")
+    matches0 = pred["matches0"]
+    if matches0.dim() != 1 or matches0.shape[0] != batch["keypoints0"].shape[0]:
+        raise ValueError(
+            f"pred['matches0'] has shape {tuple(matches0.shape)} but the batch has "
+            f"{batch['keypoints0'].shape[0]} keypoints in image 0"
+        )
+    moving0, moving1 = batch.get("moving0"), batch.get("moving1")
+    return [
+        homography_pair_statistics(
+            batch["keypoints0"][s0], batch["keypoints1"][s1], matches0[s0], batch["H_0to1"][b],
+            batch["image_size0"][b], None if moving0 is None else moving0[s0],
+            None if moving1 is None else moving1[s1], ransac_px=ransac_px)
+        for b, (s0, s1) in enumerate(zip(pair_slices(batch["ptr0"]), pair_slices(batch["ptr1"])))
+    ]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -391,12 +551,24 @@ def aggregate(stats: Sequence[dict[str, Any]]) -> dict[str, float]:
       moving keypoints. The raw counts come as ``num_moving_keypoints`` and
       ``num_matched_moving_keypoints``.
 
+    - ``h_auc@1/3/5``: :func:`pose_auc` of the corner errors (pixels) of the pairs with a
+      ``homography_error`` (:func:`homography_pair_statistics`); present only when there are
+      such pairs. ``auc@5/10/20`` are then computed over the pairs with a ``pose_error`` only,
+      and left out when there is none (a homography split has no pose AUC, rather than 0).
+
     Returns:
         The metrics above plus ``num_pairs``, ``num_matches``, ``num_correct`` and
         ``num_moving_matches``, all as python floats.
     """
-    errors = [s["pose_error"] for s in stats]
-    auc5, auc10, auc20 = pose_auc(errors, AUC_THRESHOLDS)
+    pose_errors = [s["pose_error"] for s in stats if "pose_error" in s]
+    homography_errors = [s["homography_error"] for s in stats if "homography_error" in s]
+    aucs: dict[str, float] = {}
+    if pose_errors or not homography_errors:
+        aucs.update({f"auc@{t:g}": auc
+                     for t, auc in zip(AUC_THRESHOLDS, pose_auc(pose_errors, AUC_THRESHOLDS))})
+    if homography_errors:
+        aucs.update({f"h_auc@{t:g}": auc for t, auc in zip(
+            HOMOGRAPHY_AUC_THRESHOLDS, pose_auc(homography_errors, HOMOGRAPHY_AUC_THRESHOLDS))})
 
     precisions = [s["num_correct"] / s["num_matches"] for s in stats if s["num_matches"] > 0]
     scores = [s["num_correct"] / s["num_keypoints0"] for s in stats if s["num_keypoints0"] > 0]
@@ -405,9 +577,7 @@ def aggregate(stats: Sequence[dict[str, Any]]) -> dict[str, float]:
     num_moving = sum(s["num_moving0"] + s["num_moving1"] for s in stats)
     num_matched_moving = sum(s["num_matched_moving0"] + s["num_matched_moving1"] for s in stats)
     return {
-        "auc@5": auc5,
-        "auc@10": auc10,
-        "auc@20": auc20,
+        **aucs,
         "precision": float(np.mean(precisions)) if precisions else 0.0,
         "matching_score": float(np.mean(scores)) if scores else 0.0,
         "m_mov": num_moving_matches / num_matches if num_matches else 0.0,
@@ -437,6 +607,13 @@ TABLE_COLUMNS = (
 )
 """(header, metric key, format) of the reported table, in the order of the paper's Table 1."""
 
+HOMOGRAPHY_TABLE_COLUMNS = (
+    ("H-AUC@1", "h_auc@1", "percent"),
+    ("H-AUC@3", "h_auc@3", "percent"),
+    ("H-AUC@5", "h_auc@5", "percent"),
+) + TABLE_COLUMNS[3:]
+"""The table of a homography split: corner-error AUCs in place of the pose AUCs."""
+
 
 def format_cell(value: float | None, kind: str) -> str:
     """One table cell: ratios in % with 2 decimals, counts as integers, times with 1 decimal."""
@@ -452,11 +629,14 @@ def format_cell(value: float | None, kind: str) -> str:
 def format_table(metrics: dict[str, float], title: str) -> str:
     """Render aggregated metrics as a one-row markdown table (cells by :func:`format_cell`).
 
-    Keys may carry a stage prefix (``test/auc@5``); a missing key shows as ``-``.
+    Keys may carry a stage prefix (``test/auc@5``); a missing key shows as ``-``. Metrics with
+    homography AUCs and no pose AUCs get :data:`HOMOGRAPHY_TABLE_COLUMNS`.
     """
     plain = {key.rsplit("/", 1)[-1]: value for key, value in metrics.items()}
-    header = [label for label, _, _ in TABLE_COLUMNS]
-    cells = [format_cell(plain.get(key), kind) for _, key, kind in TABLE_COLUMNS]
+    columns = HOMOGRAPHY_TABLE_COLUMNS if "h_auc@1" in plain and "auc@5" not in plain \
+        else TABLE_COLUMNS
+    header = [label for label, _, _ in columns]
+    cells = [format_cell(plain.get(key), kind) for _, key, kind in columns]
     widths = [max(len(h), len(c)) for h, c in zip(header, cells)]
     lines = [
         f"{title}",
