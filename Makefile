@@ -25,7 +25,7 @@ test-all: setup
 	$(PY) -m pytest -q $(ARGS)
 
 bench: setup
-	$(PY) bench.py $(ARGS)
+	$(PY) bench/bench.py $(ARGS)
 
 clean:
 	rm -rf .venv logs .pytest_cache

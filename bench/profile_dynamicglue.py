@@ -7,7 +7,7 @@ Stages are the ``record_function`` scopes of :meth:`DynamicGlue.match`: ``self_g
 kNN), ``cross_graph`` (descriptor top-k, lightweight mutual matching, weighted 8-point, epipolar
 edge features), ``layers`` (attention, PairNorm, residual) and ``head`` (similarity, log
 assignment, mutual-maximum filter); ``other`` is the rest (input checks, normalisation, input
-projection). Inputs as in ``bench.py``. One warm-up, then ``--repeats`` profiled calls; times
+projection). Inputs as in ``bench/bench.py``. One warm-up, then ``--repeats`` profiled calls; times
 are the profiler's CPU totals per call (the profiler adds a few per cent).
 """
 
@@ -21,6 +21,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/bench.py, not the bench/ folder
 
 import bench  # noqa: E402
 

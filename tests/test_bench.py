@@ -1,4 +1,4 @@
-"""bench.py: inputs (street cache, cut / pad to N), tables, CSV, allocator rerun, a tiny run."""
+"""bench/bench.py: inputs (street cache, cut / pad to N), tables, CSV, allocator rerun, a tiny run."""
 
 import csv
 import sys
@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+# bench/bench.py is the module; the bench/ folder beside it has no __init__.py.
+sys.path.insert(0, str(ROOT / "bench"))
 import bench  # noqa: E402
 
 

@@ -1,9 +1,9 @@
 """Inference (and training-step) timings of the zoo's matchers, end to end from keypoints and
 descriptors to matches.
 
-    python bench.py                                   # everything, into logs/bench/<timestamp>
-    python bench.py --sizes 512 1024 --repeats 3 --matchers dynamicglue kornia_lightglue
-    python bench.py --inputs random --allocator default   # synthetic inputs, one allocator
+    python bench/bench.py                                   # everything, into logs/bench/<timestamp>
+    python bench/bench.py --sizes 512 1024 --repeats 3 --matchers dynamicglue kornia_lightglue
+    python bench/bench.py --inputs random --allocator default   # synthetic inputs, one allocator
 
 Method: one process, a fixed thread count (``torch.set_num_threads``), matchers interleaved per
 size, ``--warmup`` untimed calls (they also absorb ``torch.compile``), then ``--repeats`` timed
@@ -65,9 +65,11 @@ import numpy as np
 import psutil
 import torch
 
-from dg_plugin.batching import collate_pairs
-from dg_plugin.io import atomic_open
-from dg_plugin.synthetic import SceneConfig, generate_pair
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root, as for bench/*.py
+
+from dg_plugin.batching import collate_pairs  # noqa: E402
+from dg_plugin.io import atomic_open  # noqa: E402
+from dg_plugin.synthetic import SceneConfig, generate_pair  # noqa: E402
 
 DESCRIPTOR_DIM = 256  # every matcher's node width (the published size)
 SIFT_DIM = 128
