@@ -102,6 +102,8 @@ def load_module(cfg: DictConfig, ckpt_path: str | Path | None) -> L.LightningMod
 
     ``ckpt_path`` is resolved with :func:`resolve_checkpoint` for a learned matcher only; a
     baseline ignores it (so one ``ckpt_path`` can serve a sweep over baselines and learned models).
+    A learned matcher built with pretrained ``weights`` (``model=lightglue_pretrained``) runs
+    with them when no checkpoint is given.
 
     A checkpoint is read through :func:`dg_plugin.api.load_matcher` (``weights_only=True``;
     unsafe pickles and mismatched architectures are refused with the offending keys). Its
@@ -109,7 +111,8 @@ def load_module(cfg: DictConfig, ckpt_path: str | Path | None) -> L.LightningMod
     explicitly on the command line.
 
     Raises:
-        ValueError: a learned matcher without a checkpoint, or a checkpoint of another matcher.
+        ValueError: a learned matcher without a checkpoint or pretrained weights, or a
+            checkpoint of another matcher.
     """
     from dg_plugin.api import load_matcher
     from dg_plugin.lit_module import MatcherModule
@@ -123,6 +126,10 @@ def load_module(cfg: DictConfig, ckpt_path: str | Path | None) -> L.LightningMod
         return module
     checkpoint = resolve_checkpoint(ckpt_path, name)
     if checkpoint is None:
+        pretrained = getattr(module.matcher, "weights", None)
+        if pretrained is not None:  # e.g. model=lightglue_pretrained: the authors' weights
+            log.info("model=%s: the pretrained %r weights, no checkpoint", name, pretrained)
+            return module
         if trainable:
             raise ValueError(
                 f"model={name} is a learned matcher and eval.py got no weights for it: pass "

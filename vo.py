@@ -81,8 +81,9 @@ def _plain(mapping: DictConfig | None) -> dict[str, Any]:
 def build_matcher(cfg: DictConfig, name: str) -> tuple[Any, str | None]:
     """``(PairMatcher, checkpoint or None)`` for ``cfg.model``.
 
-    A matcher with weights needs a checkpoint unless ``allow_untrained`` (random weights, for
-    smoke tests only).
+    A matcher with weights needs a checkpoint unless it was built with pretrained ``weights``
+    (``model=lightglue_pretrained``) or ``allow_untrained`` (random weights, for smoke tests
+    only).
     """
     from dg_plugin.api import load_matcher
 
@@ -92,7 +93,8 @@ def build_matcher(cfg: DictConfig, name: str) -> tuple[Any, str | None]:
         return load_matcher(ckpt, device=cfg.device, **overrides), ckpt
     conf = {**_plain(cfg.model.get("matcher_conf")), **overrides}
     matcher = load_matcher(str(cfg.model.matcher), device=cfg.device, **conf)
-    if any(True for _ in matcher.parameters()) and not cfg.get("allow_untrained"):
+    pretrained = getattr(matcher.matcher, "weights", None) is not None
+    if any(True for _ in matcher.parameters()) and not (pretrained or cfg.get("allow_untrained")):
         raise ValueError(f"model={name} has weights to learn but no checkpoint was given: pass "
                          f"ckpt_path=<file.ckpt> or ckpts.{name}=<file.ckpt> (training commands "
                          f"in docs/vo.md), or allow_untrained=true for a smoke test")

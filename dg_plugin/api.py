@@ -14,7 +14,9 @@ Three sources are accepted by :func:`load_matcher`:
   the matcher name and constructor arguments come from ``checkpoint["matcher"]`` and
   ``checkpoint["matcher_conf"]``, the weights from the ``matcher.``-prefixed state dict;
 - a folder written by ``python -m dg_plugin.export`` (``config.json`` + ``model.safetensors``);
-- a zoo name (:func:`dg_plugin.registry.list_matchers`), built with the keyword arguments.
+- a zoo name (:func:`dg_plugin.registry.list_matchers`), built with the keyword arguments;
+  ``"lightglue-disk"``, ``"lightglue-aliked"`` and ``"lighterglue-xfeat"`` carry the authors'
+  weights (found offline by :mod:`dg_plugin.weights`).
 
 Checkpoints are always read with ``torch.load(weights_only=True)``: a file whose pickle would
 import or call anything beyond tensors and plain containers is refused.
@@ -156,7 +158,7 @@ def load_matcher(source: str | Path, device: str | torch.device = "cpu",
 
     Args:
         source: a ``.ckpt`` file, a folder from ``python -m dg_plugin.export``, or a registry
-            name such as ``"mnn"``.
+            name such as ``"mnn"`` or ``"lightglue-disk"`` (the authors' weights).
         device: where the matcher runs; inputs are moved there.
         **kwargs: constructor arguments; for a checkpoint or folder they override the stored
             config (e.g. ``filter_threshold=0.2``).
@@ -172,12 +174,15 @@ def load_matcher(source: str | Path, device: str | torch.device = "cpu",
     elif path.is_file():
         matcher = _from_checkpoint(path, kwargs)
     else:
-        from dg_plugin.registry import list_matchers
+        from dg_plugin.registry import list_matchers, resolve_matcher
 
         if str(source) not in list_matchers():
             raise ValueError(f"{source!r} is neither an existing checkpoint / exported folder nor "
                              f"a matcher name; valid names: {', '.join(list_matchers())}")
-        matcher = _build(str(source), kwargs, None, None, str(source))
+        # A preset ("lightglue-disk") is stored as its matcher and arguments (weights="disk"),
+        # so that an export or a checkpoint of it rebuilds the same model.
+        name, conf = resolve_matcher(str(source), **kwargs)
+        matcher = _build(name, conf, None, None, str(source))
     return matcher.to(device).eval()
 
 

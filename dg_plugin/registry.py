@@ -1,7 +1,9 @@
 """The zoo: one explicit name -> class mapping for matchers and datamodules.
 
 Built-in entries are listed below as import paths, so that importing the registry does not
-import every model. Third-party packages add entries through the entry-point group
+import every model. Pretrained presets are zoo names too: a matcher name plus the constructor
+arguments that load the authors' weights (``"lightglue-disk"`` is ``lightglue`` with
+``weights="disk"``); keyword arguments are added to the preset's. Third-party packages add entries through the entry-point group
 ``dg_plugin.zoo``; each entry point's name is the zoo name and its object a matcher class
 (an ``nn.Module``) or a ``LightningDataModule`` class::
 
@@ -23,6 +25,12 @@ _MATCHERS: dict[str, Any] = {
     "lightglue": "dg_plugin.models.lightglue:LightGlue",
     "mnn": "dg_plugin.models.mnn:MutualNearestNeighbor",
     "superglue": "dg_plugin.models.superglue:SuperGlue",
+}
+# Zoo name -> (matcher name, constructor arguments): the authors' weights (dg_plugin.weights).
+_PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
+    "lightglue-disk": ("lightglue", {"weights": "disk"}),
+    "lightglue-aliked": ("lightglue", {"weights": "aliked"}),
+    "lighterglue-xfeat": ("lightglue", {"weights": "xfeat"}),
 }
 _DATAMODULES: dict[str, Any] = {
     "points": "datamodules.points:PointsDataModule",
@@ -89,9 +97,28 @@ def register_datamodule(name: str) -> Callable[[type[T]], type[T]]:
 
 
 def list_matchers() -> list[str]:
-    """Names of every registered matcher, built-in and from entry points."""
+    """Names of every registered matcher, built-in and from entry points, and the presets."""
     _load_entry_points()
-    return sorted(_MATCHERS)
+    return sorted({*_MATCHERS, *_PRESETS})
+
+
+def resolve_matcher(name: str, **kwargs: Any) -> tuple[str, dict[str, Any]]:
+    """``(matcher name, constructor arguments)`` of zoo name ``name`` called with ``kwargs``.
+
+    A preset gives its matcher and its arguments plus ``kwargs``; any other name is returned as
+    it is, with ``kwargs``.
+
+    Raises:
+        ValueError: a keyword argument that contradicts the preset (e.g. other ``weights``).
+    """
+    if name not in _PRESETS:
+        return name, dict(kwargs)
+    matcher, preset = _PRESETS[name]
+    for key, value in preset.items():
+        if key in kwargs and kwargs[key] != value:
+            raise ValueError(f"matcher {name!r} is {matcher!r} with {key}={value!r}; got "
+                             f"{key}={kwargs[key]!r} (use {matcher!r} for other {key})")
+    return matcher, {**preset, **kwargs}
 
 
 def list_datamodules() -> list[str]:
@@ -101,7 +128,9 @@ def list_datamodules() -> list[str]:
 
 
 def get_matcher_class(name: str) -> type:
+    """The class of matcher ``name`` (a preset's: the class it builds)."""
     _load_entry_points()
+    name = _PRESETS[name][0] if name in _PRESETS else name
     if name not in _MATCHERS:
         raise ValueError(f"unknown matcher {name!r}; valid names: {', '.join(list_matchers())}")
     return _resolve(_MATCHERS, name)
@@ -117,6 +146,7 @@ def get_datamodule_class(name: str) -> type:
 
 def get_matcher(name: str, **kwargs: Any) -> Any:
     """Build the matcher registered as ``name`` with keyword arguments ``kwargs``."""
+    name, kwargs = resolve_matcher(name, **kwargs)
     return get_matcher_class(name)(**kwargs)
 
 

@@ -45,8 +45,29 @@ SMALL_MODELS = {
 }
 
 
+def pretrained_descriptor_overrides(name: str) -> list[str] | None:
+    """For a model config with the authors' weights (``matcher_conf.weights``), the
+    ``data.descriptor_dim`` they fix (their architecture cannot shrink); None for the others."""
+    from omegaconf import OmegaConf
+
+    from dg_plugin.models.lightglue import PRETRAINED
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        model = compose(config_name="train", overrides=[f"model={name}"]).model
+    GlobalHydra.instance().clear()
+    weights = OmegaConf.select(model, "matcher_conf.weights")
+    if weights is None:
+        return None
+    return [f"data.descriptor_dim={PRETRAINED[weights].input_dim}"]
+
+
 def small_model_overrides(name: str) -> list[str]:
-    """``model=<name>`` plus the overrides that shrink it for CPU tests (none for baselines)."""
+    """``model=<name>`` plus the overrides that shrink it for CPU tests (none for baselines;
+    for pretrained weights, descriptors of their size)."""
+    pretrained = pretrained_descriptor_overrides(name)
+    if pretrained is not None:
+        return [f"model={name}", *pretrained]
     family = next((f for f in SMALL_MODELS if name.startswith(f)), None)
     return [f"model={name}"] + (SMALL_MODELS[family] if family else [])
 

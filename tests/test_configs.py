@@ -7,20 +7,22 @@ import pytest
 
 from dg_plugin import registry
 from dg_plugin.lit_module import MatcherModule
-from tests.conftest import CONF_DIR, SMALL_DATA
+from tests.conftest import CONF_DIR, SMALL_DATA, pretrained_descriptor_overrides
 
 MODEL_CONFIGS = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
 DATA_CONFIGS = sorted(p.stem for p in (CONF_DIR / "data").glob("*.yaml"))
 
 
 def test_every_registered_name_has_a_config():
-    assert set(registry.list_matchers()) <= set(MODEL_CONFIGS)
+    # A preset ("lightglue-disk") is its matcher with the authors' weights: the matcher's config.
+    matchers = {registry.resolve_matcher(name)[0] for name in registry.list_matchers()}
+    assert matchers <= set(MODEL_CONFIGS)
     assert set(registry.list_datamodules()) <= set(DATA_CONFIGS)
 
 
 @pytest.mark.parametrize("name", MODEL_CONFIGS)
 def test_model_config_instantiates_the_registered_matcher(compose_cfg, name):
-    cfg = compose_cfg([f"model={name}"])
+    cfg = compose_cfg([f"model={name}"] + (pretrained_descriptor_overrides(name) or []))
     module = hydra.utils.instantiate(cfg.model)
     assert isinstance(module, MatcherModule)
     assert isinstance(module.matcher, registry.get_matcher_class(cfg.model.matcher))

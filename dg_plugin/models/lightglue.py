@@ -3,8 +3,14 @@ rotary keypoint encoding, a dual-softmax assignment head after every layer, earl
 point pruning.
 
 Read top to bottom: the rotary positional encoding, the attention blocks, the adaptive-depth and
--width rules, the model, and :func:`load_kornia_state_dict`, which maps the weights of the peer
-implementation ``kornia.feature.LightGlue`` onto this one (used by the equivalence test).
+-width rules, the authors' pretrained configurations (:data:`PRETRAINED`), the model, and the
+weight loaders: :func:`load_kornia_state_dict` maps the weights of the peer implementation
+``kornia.feature.LightGlue`` onto this one (used by the equivalence test) and
+:func:`load_pretrained_state_dict` does the same for the authors' shipped checkpoints
+(:mod:`dg_plugin.weights`), which ``LightGlue(weights="disk" | "aliked" | "xfeat")`` loads::
+
+    LightGlue(weights="disk")                                            # shipped adaptive settings
+    LightGlue(weights="disk", depth_confidence=-1, width_confidence=-1)  # full depth and width
 
 Per pair, with ``x`` the (projected) descriptors and ``p`` the keypoints normalised to
 ``(k - size / 2) / (max(size) / 2)``::
@@ -36,6 +42,7 @@ the same match (or none) as the last head, as LightGlue trains its tokens.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -162,6 +169,89 @@ def confidence_threshold(layer: int, n_layers: int) -> float:
     return min(max(0.8 + 0.1 * math.exp(-4.0 * layer / n_layers), 0.0), 1.0)
 
 
+@dataclass(frozen=True)
+class PretrainedConfig:
+    """One set of the authors' weights: its file, architecture and shipped inference settings.
+
+    Attributes:
+        weights_file: the key of :data:`dg_plugin.weights.WEIGHTS` that holds the checkpoint.
+        input_dim, descriptor_dim, n_layers, num_heads: the architecture the weights fit.
+        depth_confidence, width_confidence, filter_threshold: the authors' inference defaults.
+    """
+
+    weights_file: str
+    input_dim: int
+    descriptor_dim: int
+    n_layers: int
+    num_heads: int
+    depth_confidence: float
+    width_confidence: float
+    filter_threshold: float
+
+
+ARCHITECTURE_FIELDS = ("input_dim", "descriptor_dim", "n_layers", "num_heads")
+
+# The shipped checkpoints: cvg/LightGlue's for DISK and ALIKED, XFeat's LighterGlue (kornia's
+# LightGlue.features presets give the same architectures and settings).
+PRETRAINED: dict[str, PretrainedConfig] = {
+    "disk": PretrainedConfig("lightglue-disk", input_dim=128, descriptor_dim=256, n_layers=9,
+                             num_heads=4, depth_confidence=0.95, width_confidence=0.99,
+                             filter_threshold=0.1),
+    "aliked": PretrainedConfig("lightglue-aliked", input_dim=128, descriptor_dim=256, n_layers=9,
+                               num_heads=4, depth_confidence=0.95, width_confidence=0.99,
+                               filter_threshold=0.1),
+    "xfeat": PretrainedConfig("lighterglue-xfeat", input_dim=64, descriptor_dim=96, n_layers=6,
+                              num_heads=1, depth_confidence=-1.0, width_confidence=0.95,
+                              filter_threshold=0.1),
+}
+
+
+def pretrained_config(weights: str) -> PretrainedConfig:
+    """The :class:`PretrainedConfig` named ``weights`` (a key of :data:`PRETRAINED`).
+
+    Raises:
+        ValueError: an unknown name (the message lists the valid ones).
+    """
+    if weights not in PRETRAINED:
+        raise ValueError(f"unknown pretrained LightGlue weights {weights!r}; valid: "
+                         f"{', '.join(PRETRAINED)} (None for random initialisation)")
+    return PRETRAINED[weights]
+
+
+# Defaults of a randomly initialised model (the published architecture and settings).
+DEFAULTS: dict[str, Any] = {"descriptor_dim": 256, "n_layers": 9, "num_heads": 4,
+                            "filter_threshold": 0.1, "depth_confidence": 0.95,
+                            "width_confidence": 0.99}
+
+
+def lightglue_settings(weights: str | None, **given: Any) -> dict[str, Any]:
+    """The architecture and inference settings of a :class:`LightGlue`, defaults filled in.
+
+    ``given`` holds the constructor's arguments (None: not given). Without ``weights`` the
+    defaults are :data:`DEFAULTS` (``input_dim`` defaults to ``descriptor_dim``); with them, the
+    weights' :class:`PretrainedConfig`, and a given architecture argument must equal it.
+
+    Raises:
+        ValueError: an unknown ``weights``, or an architecture argument that contradicts them.
+    """
+    if weights is None:
+        settings = {key: default if given.get(key) is None else given[key]
+                    for key, default in DEFAULTS.items()}
+        settings["input_dim"] = (settings["descriptor_dim"] if given.get("input_dim") is None
+                                 else given["input_dim"])
+        return settings
+    preset = pretrained_config(weights)
+    for field in ARCHITECTURE_FIELDS:
+        value, expected = given.get(field), getattr(preset, field)
+        if value is not None and value != expected:
+            raise ValueError(f"{field}={value} contradicts the pretrained weights {weights!r}, "
+                             f"which have {field}={expected}; leave {field} unset or build "
+                             f"without weights")
+    return {key: getattr(preset, key) if given.get(key) is None else given[key]
+            for key in (*ARCHITECTURE_FIELDS, "filter_threshold", "depth_confidence",
+                        "width_confidence")}
+
+
 class LightGlue(Matcher):
     """The LightGlue matcher (see the module docstring), one pair at a time.
 
@@ -173,33 +263,55 @@ class LightGlue(Matcher):
     went through (smaller when pruned), and, when every layer ran on every point (training, or
     adaptivity off), ``layer_log_assignments``: one such list per layer, for the loss.
 
+    With ``weights`` the model starts from the authors' checkpoint (:data:`PRETRAINED`): the
+    architecture arguments default to that checkpoint's and may only repeat them, the inference
+    settings default to the authors' and may be changed (``depth_confidence=-1,
+    width_confidence=-1`` runs every layer on every point).
+
     Args:
-        descriptor_dim: width ``d`` of the embeddings; a multiple of ``2 * num_heads``.
+        descriptor_dim: width ``d`` of the embeddings; a multiple of ``2 * num_heads``
+            (default 256).
         input_dim: descriptor size of the input; None means ``descriptor_dim``, otherwise a
             learned linear projection ``input_dim -> descriptor_dim``.
-        n_layers: number of (self, cross) layers, each with its own assignment head.
-        num_heads: attention heads.
-        filter_threshold: minimum ``P_ij`` of a returned match.
-        depth_confidence: early-stopping ratio of confident points; -1 disables.
-        width_confidence: prune points with matchability ``<= 1 - width_confidence``; -1 disables.
+        n_layers: number of (self, cross) layers, each with its own assignment head (default 9).
+        num_heads: attention heads (default 4).
+        filter_threshold: minimum ``P_ij`` of a returned match (default 0.1).
+        depth_confidence: early-stopping ratio of confident points; -1 disables (default 0.95).
+        width_confidence: prune points with matchability ``<= 1 - width_confidence``; -1 disables
+            (default 0.99).
         confidence_loss_weight: weight of the confidence classifier's loss (0: not trained).
+        weights: ``"disk"``, ``"aliked"`` or ``"xfeat"``: load the authors' weights for those
+            features (:func:`load_pretrained_state_dict`); None: random initialisation.
+
+    Raises:
+        ValueError: an unknown ``weights``, or an architecture argument that contradicts them
+            (the message names the argument).
+        dg_plugin.weights.WeightsNotFoundError: the weights file is missing or corrupt.
     """
 
     trainable = True
 
-    def __init__(self, *, descriptor_dim: int = 256, input_dim: int | None = None,
-                 n_layers: int = 9, num_heads: int = 4, filter_threshold: float = 0.1,
-                 depth_confidence: float = 0.95, width_confidence: float = 0.99,
-                 confidence_loss_weight: float = 1.0) -> None:
+    def __init__(self, *, descriptor_dim: int | None = None, input_dim: int | None = None,
+                 n_layers: int | None = None, num_heads: int | None = None,
+                 filter_threshold: float | None = None, depth_confidence: float | None = None,
+                 width_confidence: float | None = None, confidence_loss_weight: float = 1.0,
+                 weights: str | None = None) -> None:
         super().__init__()
+        settings = lightglue_settings(
+            weights, descriptor_dim=descriptor_dim, input_dim=input_dim, n_layers=n_layers,
+            num_heads=num_heads, filter_threshold=filter_threshold,
+            depth_confidence=depth_confidence, width_confidence=width_confidence)
+        descriptor_dim, input_dim = settings["descriptor_dim"], settings["input_dim"]
+        n_layers, num_heads = settings["n_layers"], settings["num_heads"]
         check_heads(descriptor_dim, num_heads)
+        self.weights = weights
         self.descriptor_dim = descriptor_dim
-        self.input_dim = descriptor_dim if input_dim is None else input_dim
+        self.input_dim = input_dim
         self.n_layers = n_layers
         self.num_heads = num_heads
-        self.filter_threshold = filter_threshold
-        self.depth_confidence = depth_confidence
-        self.width_confidence = width_confidence
+        self.filter_threshold = settings["filter_threshold"]
+        self.depth_confidence = settings["depth_confidence"]
+        self.width_confidence = settings["width_confidence"]
         self.confidence_loss_weight = confidence_loss_weight
 
         self.input_projection = input_projection(self.input_dim, descriptor_dim)
@@ -209,6 +321,8 @@ class LightGlue(Matcher):
         self.heads = nn.ModuleList(AssignmentHead(descriptor_dim) for _ in range(n_layers))
         self.confidence = nn.ModuleList(nn.Linear(descriptor_dim, 1) for _ in range(n_layers - 1))
         self.confidence_thresholds = [confidence_threshold(i, n_layers) for i in range(n_layers)]
+        if weights is not None:
+            self.load_state_dict(load_pretrained_state_dict(weights), strict=True)
 
     # Adaptivity -----------------------------------------------------------------------------
 
@@ -378,19 +492,19 @@ class LightGlue(Matcher):
         return total, terms
 
 
-def load_kornia_state_dict(model: LightGlue, state_dict: dict[str, Tensor]) -> None:
-    """Load the weights of a ``kornia.feature.LightGlue`` of the same configuration.
+def kornia_to_ours(state_dict: dict[str, Tensor], descriptor_dim: int,
+                   num_heads: int) -> dict[str, Tensor]:
+    """Rename the weights of a ``kornia.feature.LightGlue`` (cvg/LightGlue's current layout)
+    to this model's.
 
     Kornia (like cvg/LightGlue) packs self-attention queries, keys and values into one
     ``Wqkv`` whose outputs are ordered (head, channel, q/k/v); this model keeps three
-    projections. Raises if a key is left over or missing on either side.
+    projections.
 
-    Args:
-        model: the model to fill, built with the same ``descriptor_dim``, ``input_dim``,
-            ``n_layers`` and ``num_heads``.
-        state_dict: ``kornia_model.state_dict()``.
+    Raises:
+        KeyError: a key of ``state_dict`` that has no counterpart here.
     """
-    dim, heads = model.descriptor_dim, model.num_heads
+    dim, heads = descriptor_dim, num_heads
     ours: dict[str, Tensor] = {}
     renames = {"self_attn.out_proj": "self_block.merge", "self_attn.ffn": "self_block.ffn",
                "cross_attn.to_qk": "cross_block.query_key", "cross_attn.to_v": "cross_block.value",
@@ -420,4 +534,52 @@ def load_kornia_state_dict(model: LightGlue, state_dict: dict[str, Tensor]) -> N
             ours[".".join(["layers", parts[1], renames[block], *parts[4:]])] = value
         else:
             raise KeyError(f"unexpected kornia LightGlue weight {key!r}")
-    model.load_state_dict(ours, strict=True)
+    return ours
+
+
+def load_kornia_state_dict(model: LightGlue, state_dict: dict[str, Tensor]) -> None:
+    """Load the weights of a ``kornia.feature.LightGlue`` of the same configuration.
+
+    Raises if a key is left over or missing on either side (see :func:`kornia_to_ours`).
+
+    Args:
+        model: the model to fill, built with the same ``descriptor_dim``, ``input_dim``,
+            ``n_layers`` and ``num_heads``.
+        state_dict: ``kornia_model.state_dict()``.
+    """
+    model.load_state_dict(kornia_to_ours(state_dict, model.descriptor_dim, model.num_heads),
+                          strict=True)
+
+
+def load_pretrained_state_dict(name: str) -> dict[str, Tensor]:
+    """The authors' weights ``name`` (a key of :data:`PRETRAINED`) in this model's layout.
+
+    The shipped files differ from kornia's layout the way kornia's ``LightGlue.__init__``
+    undoes: LighterGlue's matcher sits under ``matcher.`` next to the XFeat ``extractor.``
+    weights (dropped), and the DISK file uses cvg/LightGlue's first key names
+    (``self_attn.{i}.*`` / ``cross_attn.{i}.*`` for ``transformers.{i}.self_attn.*`` ...) and
+    carries a scalar ``log_assignment.{i}.r``, equal to 1 and used by no implementation.
+
+    Raises:
+        ValueError: an unknown name.
+        dg_plugin.weights.WeightsNotFoundError: the file is missing, truncated or altered.
+        KeyError: the file holds a weight with no counterpart in this model.
+    """
+    from dg_plugin.weights import load_weights
+
+    config = pretrained_config(name)
+    renamed: dict[str, Tensor] = {}
+    for key, value in load_weights(config.weights_file).items():
+        if key.startswith("extractor."):
+            continue
+        key = key.removeprefix("matcher.")
+        parts = key.split(".")
+        if parts[0] in ("self_attn", "cross_attn") and parts[1].isdigit():
+            key = ".".join(["transformers", parts[1], parts[0], *parts[2:]])
+        if parts[0] == "log_assignment" and parts[-1] == "r":
+            if not torch.all(value == 1):
+                raise KeyError(f"{config.weights_file}: {key} is {value.tolist()}, but only "
+                               f"an unused 1 is supported")
+            continue
+        renamed[key] = value
+    return kornia_to_ours(renamed, config.descriptor_dim, config.num_heads)
