@@ -2,8 +2,9 @@
 
 Registered in ``conf/hydra/default.yaml`` under ``hydra.callbacks``, so both
 ``python train.py -m ...`` and ``python eval.py -m ...`` write ``comparison.md``,
-``comparison.csv``, ``pose_error_curves.png`` and ``moving_bars.png`` into ``hydra.sweep.dir``
-(see :mod:`dg_plugin.comparison`).
+``comparison.csv``, ``moving_bars.png`` and the error curves (``pose_error_curves.png`` for jobs
+with poses, ``homography_error_curves.png`` for jobs on homography data) into
+``hydra.sweep.dir`` (see :mod:`dg_plugin.comparison`).
 """
 
 from __future__ import annotations

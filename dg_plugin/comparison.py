@@ -1,4 +1,4 @@
-"""Compare evaluated runs: one table row per run, pose-error curves and a moving-object chart.
+"""Compare evaluated runs: one table row per run, error curves and a moving-object chart.
 
 A *run folder* is what ``train.py`` / ``eval.py`` leave behind: ``metrics.json`` (written by
 ``callbacks.matching_metrics.MatchingMetrics``), ``test_pairs.csv`` (per-pair statistics) and,
@@ -6,10 +6,17 @@ from Hydra, ``.hydra/overrides.yaml``. :func:`write_comparison` turns the run fo
 sweep folder into
 
 - ``comparison.md``: a markdown table laid out like Table 1 of the DynamicGlue paper (MNN, the
-  learned baselines, DynamicGlue, then its ablations; metrics in %, ms per pair);
-- ``comparison.csv``: the same rows with full precision, plus the job number and run folder;
+  learned baselines, DynamicGlue, then its ablations; metrics in %, ms per pair). Runs on
+  homography data (``data=homography`` / ``hpatches``) report ``h_auc@1/3/5`` instead of the pose
+  AUCs: the table has the pose AUC columns when some run has them, the H-AUC columns when some
+  run has those, and a ``-`` where a run lacks a column of the other kind;
+- ``comparison.csv``: the same rows with full precision (empty cells for ``-``), plus the job
+  number and run folder;
 - ``pose_error_curves.png``: the fraction of pairs whose pose error is below each threshold, one
-  curve per run (the curves whose normalised areas are the AUCs);
+  curve per run with pose errors (the curves whose normalised areas are the AUCs); not written
+  when no run has pose errors;
+- ``homography_error_curves.png``: the same for the homography corner errors (pixels) of the
+  runs that have them; written only when some run has;
 - ``moving_bars.png``: M_mov and K_mov per run as bars.
 
 Pictures are drawn with OpenCV (no plotting library is a dependency).
@@ -22,21 +29,24 @@ import io
 import json
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 from dg_plugin.io import write_atomic
-from dg_plugin.metrics import AUC_THRESHOLDS, TABLE_COLUMNS, format_cell
+from dg_plugin.metrics import (AUC_THRESHOLDS, HOMOGRAPHY_AUC_THRESHOLDS,
+                               HOMOGRAPHY_TABLE_COLUMNS, TABLE_COLUMNS, format_cell)
 
 METRICS_FILE = "metrics.json"
 PAIRS_FILE = "test_pairs.csv"
 
-# Row order of the paper's Table 1: descriptor baselines, learned baselines, DynamicGlue, then
-# its ablations; names not listed follow, in job order.
-MODEL_ORDER = ("mnn", "mnn_ratio", "superglue", "lightglue", "dynamicglue", "dynamicglue_cpu",
+# Row order of the paper's Table 1: descriptor baselines, the authors' pretrained LightGlue
+# models (as shipped, then fine-tuned here), the learned baselines trained here, DynamicGlue,
+# then its ablations; names not listed follow, in job order.
+MODEL_ORDER = ("mnn", "mnn_ratio", "lightglue_pretrained", "lighterglue_pretrained",
+               "lightglue_finetune", "superglue", "lightglue", "dynamicglue", "dynamicglue_cpu",
                "dynamicglue_no_edge_features", "dynamicglue_no_time", "dynamicglue_no_pair_norm",
                "dynamicglue_iterative")
 
@@ -48,7 +58,8 @@ _FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX, without importing cv2 at module import
 
 @dataclass
 class Run:
-    """One evaluated run: its folder, job number, overrides, metrics and per-pair pose errors."""
+    """One evaluated run: its folder, job number, overrides, metrics and per-pair errors
+    (pose errors in degrees, homography corner errors in pixels; inf = failed estimate)."""
 
     folder: Path
     job: int | None
@@ -56,6 +67,7 @@ class Run:
     overrides: list[str]
     metrics: dict[str, float]
     pose_errors: list[float]
+    homography_errors: list[float] = field(default_factory=list)
 
 
 def _job_number(folder: Path) -> int | None:
@@ -81,6 +93,8 @@ def read_run(folder: str | Path) -> Run:
         record = json.loads(metrics_path.read_text())
         metrics = {key.split("/", 1)[1]: float(value) for key, value in record.items()
                    if key.startswith("test/")}
+        # A NaN (json.loads reads it) would print as "nan"; it is shown as a missing value.
+        metrics = {key: value for key, value in metrics.items() if not math.isnan(value)}
     except (ValueError, TypeError, AttributeError) as error:
         raise ValueError(f"{metrics_path} is not a metrics file of MatchingMetrics "
                          f"({error})") from error
@@ -91,18 +105,30 @@ def read_run(folder: str | Path) -> Run:
     if overrides_path.is_file():
         overrides = [str(o) for o in (yaml.safe_load(overrides_path.read_text()) or [])]
     pose_errors: list[float] = []
+    homography_errors: list[float] = []
     pairs_path = folder / PAIRS_FILE
     if pairs_path.is_file():
         with open(pairs_path, newline="") as f:
+            reader = csv.DictReader(f)
+            columns = [c for c in ("pose_error", "homography_error")
+                       if c in (reader.fieldnames or [])]
+            if not columns:
+                raise ValueError(f"{pairs_path} has neither a pose_error nor a homography_error "
+                                 f"column")
             try:
-                # Homography pairs have no pose: their pose_error cell is empty.
-                pose_errors = [float(row["pose_error"]) for row in csv.DictReader(f)
-                               if row["pose_error"] != ""]
-            except (KeyError, ValueError, TypeError) as error:
-                raise ValueError(f"{pairs_path} has no readable pose_error column "
+                # A pair fills one of the two: homography pairs leave pose_error empty and
+                # pose pairs homography_error.
+                for row in reader:
+                    if row.get("pose_error") not in (None, ""):
+                        pose_errors.append(float(row["pose_error"]))
+                    if row.get("homography_error") not in (None, ""):
+                        homography_errors.append(float(row["homography_error"]))
+            except (ValueError, TypeError) as error:
+                raise ValueError(f"{pairs_path} has an unreadable {' / '.join(columns)} value "
                                  f"({error})") from error
     model = str(record.get("model") or folder.name)
-    return Run(folder, _job_number(folder), model, overrides, metrics, pose_errors)
+    return Run(folder, _job_number(folder), model, overrides, metrics, pose_errors,
+               homography_errors)
 
 
 def find_runs(sweep_dir: str | Path) -> list[Run]:
@@ -129,31 +155,60 @@ def distinguishing_overrides(runs: Sequence[Run]) -> list[str]:
     return [" ".join(o for o in overrides if o not in shared) or "-" for overrides in own]
 
 
+POSE_AUC_COLUMNS = TABLE_COLUMNS[:3]
+"""(header, metric key, format) of the pose AUCs: AUC@5/10/20."""
+HOMOGRAPHY_AUC_COLUMNS = HOMOGRAPHY_TABLE_COLUMNS[:3]
+"""(header, metric key, format) of the homography AUCs: H-AUC@1/3/5."""
+OTHER_COLUMNS = TABLE_COLUMNS[3:]
+"""The columns every table has after the AUCs: P, MS, M_mov, K_mov, pairs, matches, ms/pair."""
+
 HEADER = ["model", "overrides"] + [label for label, _, _ in TABLE_COLUMNS]
+"""The header of a table of pose runs only (:func:`table_columns` gives any table's)."""
 _ARROWS = {"M_mov": "M_mov ↓", "K_mov": "K_mov ↓", "ms/pair": "ms/pair ↓"}
+
+
+def table_columns(runs: Sequence[Run]) -> list[tuple[str, str, str]]:
+    """The (header, metric key, format) columns of the runs' table: the pose AUCs when a run has
+    one (or when no run has a homography AUC either), then the homography AUCs when a run has
+    one, then :data:`OTHER_COLUMNS`."""
+    def has_any(columns: Sequence[tuple[str, str, str]]) -> bool:
+        return any(key in run.metrics for run in runs for _, key, _ in columns)
+
+    homography = has_any(HOMOGRAPHY_AUC_COLUMNS)
+    pose = has_any(POSE_AUC_COLUMNS) or not homography
+    return [*(POSE_AUC_COLUMNS if pose else ()), *(HOMOGRAPHY_AUC_COLUMNS if homography else ()),
+            *OTHER_COLUMNS]
+
+
+def table_header(runs: Sequence[Run]) -> list[str]:
+    """``model``, ``overrides`` and the labels of :func:`table_columns`."""
+    return ["model", "overrides"] + [label for label, _, _ in table_columns(runs)]
 
 
 def format_markdown(runs: Sequence[Run], title: str | None = None) -> str:
     """The comparison table as markdown: one row per run, metrics in %, counts, ms per pair.
 
-    Higher is better except for the columns marked ↓; the best AUC, P and MS are in bold
-    (unless every row ties).
+    Columns are :func:`table_columns`; a run without a column's metric shows ``-``. Higher is
+    better except for the columns marked ↓; the best AUC, H-AUC, P and MS are in bold when at
+    least two runs have the metric and they do not all tie.
     """
     runs = list(runs)
+    columns = table_columns(runs)
     overrides = distinguishing_overrides(runs) if runs else []
-    bold_keys = [key for label, key, kind in TABLE_COLUMNS
-                 if kind == "percent" and label not in _ARROWS]
-    best = {key: max((r.metrics.get(key, -math.inf) for r in runs), default=None)
-            for key in bold_keys}
+    best: dict[str, float] = {}
+    for label, key, kind in columns:
+        values = [r.metrics[key] for r in runs if key in r.metrics]
+        if kind == "percent" and label not in _ARROWS and len(values) > 1 \
+                and min(values) != max(values):
+            best[key] = max(values)
     lines = [f"### {title}", ""] if title else []
-    lines.append("| " + " | ".join(_ARROWS.get(h, h) for h in HEADER) + " |")
-    lines.append("|---|---|" + "---:|" * len(TABLE_COLUMNS))
+    lines.append("| " + " | ".join(_ARROWS.get(h, h) for h in table_header(runs)) + " |")
+    lines.append("|---|---|" + "---:|" * len(columns))
     for run, extra in zip(runs, overrides):
         cells = [run.model, extra.replace("|", "\\|")]
-        for _, key, kind in TABLE_COLUMNS:
+        for _, key, kind in columns:
             text = format_cell(run.metrics.get(key), kind)
-            if key in best and len(runs) > 1 and run.metrics.get(key) == best[key] and any(
-                    other.metrics.get(key) != best[key] for other in runs):
+            if key in best and run.metrics.get(key) == best[key]:
                 text = f"**{text}**"
             cells.append(text)
         lines.append("| " + " | ".join(cells) + " |")
@@ -161,13 +216,14 @@ def format_markdown(runs: Sequence[Run], title: str | None = None) -> str:
 
 
 def format_csv(runs: Sequence[Run]) -> str:
-    """The comparison rows as CSV: the markdown columns (ratios in %, unrounded), job, folder."""
+    """The comparison rows as CSV: the markdown columns (ratios in %, unrounded; a missing metric
+    is an empty cell), job, folder."""
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(HEADER + ["job", "run_dir"])
+    writer.writerow(table_header(runs) + ["job", "run_dir"])
     for run, extra in zip(runs, distinguishing_overrides(runs) if runs else []):
         row: list[Any] = [run.model, extra]
-        for _, key, kind in TABLE_COLUMNS:
+        for _, key, kind in table_columns(runs):
             value = run.metrics.get(key)
             row.append("" if value is None else 100.0 * value if kind == "percent" else value)
         row += ["" if run.job is None else run.job, str(run.folder)]
@@ -263,19 +319,24 @@ def recall_curve(errors: Sequence[float], x_max: float) -> tuple[np.ndarray, np.
 
 
 def draw_pose_error_curves(curves: dict[str, Sequence[float]],
-                           frame: PlotFrame = PlotFrame()) -> np.ndarray:
-    """Cumulative pose-error curves as a BGR image ``(H, W, 3)``.
+                           frame: PlotFrame = PlotFrame(),
+                           x_label: str = "pose error threshold (deg)",
+                           title: str = "cumulative pose error") -> np.ndarray:
+    """Cumulative error curves as a BGR image ``(H, W, 3)``.
 
     Args:
-        curves: legend label -> per-pair pose errors in degrees (inf = failed estimate).
-        frame: plot geometry; ``x_max`` is the largest error shown (degrees).
+        curves: legend label -> per-pair errors (pose errors in degrees by default; inf = failed
+            estimate).
+        frame: plot geometry; ``x_max`` is the largest error shown.
+        x_label: the x axis' label (its unit).
+        title: the plot's title.
     """
     import cv2
 
     canvas = _canvas(frame)
     _axes(canvas, frame, x_ticks=np.linspace(frame.x_min, frame.x_max, 5),
-          y_ticks=np.linspace(0, frame.y_max, 6), x_label="pose error threshold (deg)",
-          y_label="pairs below", title="cumulative pose error")
+          y_ticks=np.linspace(0, frame.y_max, 6), x_label=x_label,
+          y_label="pairs below", title=title)
     for i, errors in enumerate(curves.values()):
         xs, ys = recall_curve(errors, frame.x_max)
         points = np.array([frame.to_pixel(x, y) for x, y in zip(xs, ys)], np.int32)
@@ -350,28 +411,39 @@ def write_comparison(sweep_dir: str | Path, runs: Sequence[Run] | None = None,
         title: a heading for ``comparison.md``.
 
     Returns:
-        ``{"md", "csv", "curves", "bars"}`` -> the written paths; empty when no run finished.
+        ``{"md", "csv", "bars"}`` plus ``"curves"`` (pose error curves) when a run has pose
+        errors and ``"h_curves"`` (homography error curves) when a run has homography errors
+        -> the written paths; empty when no run finished.
     """
     sweep_dir = Path(sweep_dir)
     runs = table_order(find_runs(sweep_dir) if runs is None else runs)
     if not runs:
         return {}
     labels = _labels(runs)
-    outputs = {"md": sweep_dir / "comparison.md", "csv": sweep_dir / "comparison.csv",
-               "curves": sweep_dir / "pose_error_curves.png",
-               "bars": sweep_dir / "moving_bars.png"}
+    outputs = {"md": sweep_dir / "comparison.md", "csv": sweep_dir / "comparison.csv"}
     write_atomic(outputs["md"], format_markdown(runs, title))
     write_atomic(outputs["csv"], format_csv(runs))
-    curve_label = f"AUC@{AUC_THRESHOLDS[-1]:g}"
-    curves = {f"{label} {100 * run.metrics.get('auc@20', 0.0):.1f}": run.pose_errors
-              for label, run in zip(labels, runs)}
-    frame = PlotFrame(x_max=float(AUC_THRESHOLDS[-1]))
-    canvas = draw_pose_error_curves(curves, frame)
-    import cv2
+    for output, errors_of, key, thresholds, unit, kind in (
+            ("curves", "pose_errors", "auc", AUC_THRESHOLDS, "deg", "pose"),
+            ("h_curves", "homography_errors", "h_auc", HOMOGRAPHY_AUC_THRESHOLDS, "px",
+             "homography")):
+        plotted = [(label, run) for label, run in zip(labels, runs) if getattr(run, errors_of)]
+        if not plotted:
+            continue
+        auc_key = f"{key}@{thresholds[-1]:g}"
+        curves = {f"{label} {100 * run.metrics.get(auc_key, 0.0):.1f}": getattr(run, errors_of)
+                  for label, run in plotted}
+        frame = PlotFrame(x_max=float(thresholds[-1]))
+        canvas = draw_pose_error_curves(curves, frame, x_label=f"{kind} error threshold ({unit})",
+                                        title=f"cumulative {kind} error")
+        import cv2
 
-    cv2.putText(canvas, f"legend: model {curve_label} (%)", (frame.width - frame.right + 12,
-                frame.height - 12), _FONT, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-    _write_png(outputs["curves"], canvas)
+        cv2.putText(canvas, f"legend: model {auc_key.upper().replace('_', '-')} (%)",
+                    (frame.width - frame.right + 12, frame.height - 12), _FONT, 0.35, (0, 0, 0),
+                    1, cv2.LINE_AA)
+        outputs[output] = sweep_dir / f"{kind}_error_curves.png"
+        _write_png(outputs[output], canvas)
+    outputs["bars"] = sweep_dir / "moving_bars.png"
     bars = {label: (run.metrics.get("m_mov", 0.0), run.metrics.get("k_mov", 0.0))
             for label, run in zip(labels, runs)}
     _write_png(outputs["bars"], draw_moving_bars(bars))

@@ -15,15 +15,22 @@ from dg_plugin.comparison import PALETTE, PlotFrame
 
 
 def _run_folder(root: Path, name: str, model: str, metrics: dict[str, float],
-                pose_errors: list[float], overrides: list[str]) -> Path:
+                pose_errors: list[float], overrides: list[str],
+                homography_errors: list[float] | None = None) -> Path:
+    """A run folder as MatchingMetrics writes it; with ``homography_errors`` its pairs are
+    homography pairs (empty pose_error cells, as in test_pairs.csv of data=homography)."""
     folder = root / name
     (folder / ".hydra").mkdir(parents=True)
     record = {"model": model, "data": "points", **{f"test/{k}": v for k, v in metrics.items()}}
     (folder / "metrics.json").write_text(json.dumps(record))
     with open(folder / "test_pairs.csv", "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["pair", "pose_error"])
-        writer.writerows([[f"p{i}", e] for i, e in enumerate(pose_errors)])
+        if homography_errors is None:
+            writer.writerow(["pair", "pose_error"])
+            writer.writerows([[f"p{i}", e] for i, e in enumerate(pose_errors)])
+        else:
+            writer.writerow(["pair", "pose_error", "homography_error"])
+            writer.writerows([[f"h{i}", "", e] for i, e in enumerate(homography_errors)])
     (folder / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
     return folder
 
@@ -64,6 +71,89 @@ def test_table_rows_follow_the_paper_order_with_percentages(sweep):
     assert dg["AUC@20"] == mnn["AUC@20"] == "75.00"  # a tie of all rows: no bold
     assert dg["K_mov"] == "10.00" and mnn["M_mov"] == "20.00"
     assert dg["pairs"] == "4" and dg["matches"] == "120" and dg["ms/pair"] == "12.3"
+
+
+METRICS_H = {"h_auc@1": 0.2, "h_auc@3": 0.6, "h_auc@5": 0.7, "precision": 0.95,
+             "matching_score": 0.3, "m_mov": 0.0, "k_mov": 0.0, "num_pairs": 3.0,
+             "num_matches": 90.0, "ms_per_pair": 4.0}
+POSE_AUCS = ["AUC@5", "AUC@10", "AUC@20"]
+H_AUCS = ["H-AUC@1", "H-AUC@3", "H-AUC@5"]
+
+
+def _homography_sweep(root: Path, first_job: int = 0) -> Path:
+    _run_folder(root, f"{first_job}_dynamicglue", "dynamicglue", METRICS_H, [],
+                ["model=dynamicglue", "data=homography"], homography_errors=[0.5, 2.0, math.inf])
+    _run_folder(root, f"{first_job + 1}_mnn", "mnn", {**METRICS_H, "h_auc@1": 0.4}, [],
+                ["model=mnn", "data=homography"], homography_errors=[0.2, 0.2, 9.0])
+    return root
+
+
+def test_homography_runs_get_h_auc_columns_and_no_pose_auc(tmp_path):
+    outputs = comparison.write_comparison(_homography_sweep(tmp_path))
+    table = outputs["md"].read_text()
+    header = [c.strip() for c in table.splitlines()[0].strip("|").split("|")]
+    assert header[:5] == ["model", "overrides", *H_AUCS]
+    assert not set(POSE_AUCS) & set(header) and "nan" not in table.lower()
+    mnn, dg = (dict(zip(comparison.table_header(comparison.find_runs(tmp_path)), row))
+               for row in _cells(table))
+    assert (mnn["model"], dg["model"]) == ("mnn", "dynamicglue")
+    assert mnn["H-AUC@1"] == "**40.00**" and dg["H-AUC@1"] == "20.00"
+    assert mnn["H-AUC@5"] == dg["H-AUC@5"] == "70.00"  # a tie of all rows: no bold
+    assert dg["P"] == "95.00" and dg["pairs"] == "3"
+    with open(outputs["csv"]) as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0])[2:5] == H_AUCS and "AUC@5" not in rows[0]
+    assert float(rows[1]["H-AUC@3"]) == pytest.approx(60.0)
+    # No pose errors: no pose curve; the corner-error curves instead.
+    assert set(outputs) == {"md", "csv", "h_curves", "bars"}
+    assert outputs["h_curves"].name == "homography_error_curves.png"
+    assert not (tmp_path / "pose_error_curves.png").exists()
+    runs = comparison.find_runs(tmp_path)
+    assert [r.homography_errors for r in runs] == [[0.5, 2.0, math.inf], [0.2, 0.2, 9.0]]
+    assert all(r.pose_errors == [] for r in runs)
+
+
+def test_a_mixed_sweep_shows_both_auc_groups_with_empty_cells(sweep):
+    _homography_sweep(sweep, first_job=2)  # jobs 2 and 3 beside the pose jobs 0 and 1
+    runs = comparison.table_order(comparison.find_runs(sweep))
+    assert [(r.model, r.job) for r in runs] == [("mnn", 1), ("mnn", 3), ("dynamicglue", 0),
+                                                 ("dynamicglue", 2)]
+    assert comparison.table_header(runs)[2:8] == POSE_AUCS + H_AUCS
+    rows = [dict(zip(comparison.table_header(runs), row))
+            for row in _cells(comparison.format_markdown(runs))]
+    pose_mnn, h_mnn, pose_dg, h_dg = rows
+    assert [pose_mnn[k] for k in POSE_AUCS + H_AUCS] == ["**50.00**", "50.00", "75.00",
+                                                         "-", "-", "-"]
+    assert [h_mnn[k] for k in POSE_AUCS + H_AUCS] == ["-", "-", "-", "**40.00**", "60.00",
+                                                      "70.00"]
+    assert pose_dg["AUC@5"] == "25.00" and h_dg["H-AUC@1"] == "20.00"
+    assert h_dg["P"] == "**95.00**"  # P is compared across both kinds of runs
+    with open(comparison.write_comparison(sweep, runs=runs)["csv"]) as f:
+        csv_rows = list(csv.DictReader(f))
+    assert csv_rows[0]["H-AUC@1"] == "" and csv_rows[1]["AUC@20"] == ""
+    assert float(csv_rows[1]["H-AUC@1"]) == pytest.approx(40.0)
+    assert all((sweep / name).is_file() for name in ("pose_error_curves.png",
+                                                      "homography_error_curves.png"))
+
+
+def test_rows_put_pretrained_lightglue_between_the_baselines_and_trained_models(tmp_path):
+    names = ["dynamicglue_no_time", "my_matcher", "lightglue", "lightglue_finetune",
+             "dynamicglue", "lighterglue_pretrained", "superglue", "other", "mnn_ratio",
+             "lightglue_pretrained", "mnn"]
+    for job, name in enumerate(names):
+        _run_folder(tmp_path, f"{job}_{name}", name, METRICS_DG, [1.0], [f"model={name}"])
+    runs = comparison.table_order(comparison.find_runs(tmp_path))
+    assert [r.model for r in runs] == [
+        "mnn", "mnn_ratio", "lightglue_pretrained", "lighterglue_pretrained",
+        "lightglue_finetune", "superglue", "lightglue", "dynamicglue", "dynamicglue_no_time",
+        "my_matcher", "other"]  # names not listed last, in job order
+
+
+def test_a_nan_metric_is_shown_as_missing(tmp_path):
+    _run_folder(tmp_path, "0_mnn", "mnn", {**METRICS_MNN, "auc@5": math.nan}, [1.0], [])
+    table = comparison.format_markdown(comparison.find_runs(tmp_path))
+    row = dict(zip(comparison.HEADER, _cells(table)[0]))
+    assert row["AUC@5"] == "-" and row["AUC@10"] == "50.00" and "nan" not in table.lower()
 
 
 def test_write_comparison_writes_md_csv_and_plots(sweep):

@@ -93,6 +93,74 @@ def test_checkpoint_monitors_pose_auc_with_matching_metrics_else_the_loss(tmp_pa
     assert float(alone.best_model_score) == 1.0
 
 
+class _ScriptedHomography(pl.LightningModule):
+    """Validation on one hand-built homography pair (a shift by (5, 3) px): epochs listed in
+    ``perfect`` predict every true match (corner error 0, ``val/h_auc@5`` = 1), the others none
+    (a failed estimate, ``val/h_auc@5`` = 0); ``val/loss`` = ``losses[epoch]``."""
+
+    def __init__(self, perfect: set[int], losses: list[float]) -> None:
+        super().__init__()
+        self.perfect, self.losses = perfect, losses
+        self.weight = torch.nn.Parameter(torch.zeros(()))
+
+    def training_step(self, batch, batch_idx):
+        return (self.weight - 1.0) ** 2
+
+    def validation_step(self, batch, batch_idx):
+        keypoints0 = torch.tensor([[x, y] for x in (20.0, 90.0, 160.0, 230.0)
+                                   for y in (30.0, 120.0, 200.0)])
+        shift = torch.tensor([5.0, 3.0])
+        pair = {"keypoints0": keypoints0, "keypoints1": keypoints0 + shift,
+                "ptr0": torch.tensor([0, 12]), "ptr1": torch.tensor([0, 12]),
+                "H_0to1": torch.tensor([[[1.0, 0.0, 5.0], [0.0, 1.0, 3.0], [0.0, 0.0, 1.0]]]),
+                "image_size0": torch.tensor([[320.0, 240.0]])}
+        matched = self.current_epoch in self.perfect
+        matches0 = torch.arange(12) if matched else torch.full((12,), -1)
+        self.log("val/loss", self.losses[self.current_epoch])
+        return {"pred": {"matches0": matches0}, "batch": pair}
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+
+def test_checkpoint_monitors_homography_auc_when_validation_logs_no_pose_auc(tmp_path):
+    # The loss is lowest at epoch 2, the homography AUC highest at epoch 1.
+    losses = [1.0, 3.0, 0.5]
+    first = MatchingCheckpoint(dirpath=str(tmp_path), monitor="val/auc@20", mode="max",
+                               save_last=True)
+    trainer = _fit(_ScriptedHomography({1}, losses), [first, MatchingMetrics()], epochs=2)
+    assert float(trainer.callback_metrics["val/h_auc@5"]) == 1.0  # epoch 1, scored for real
+    assert "val/auc@20" not in trainer.callback_metrics
+    assert (first.monitor, first.mode) == ("val/h_auc@5", "max")
+    assert Path(first.best_model_path).name == "epoch=1-step=4.ckpt"
+    assert float(first.best_model_score) == 1.0
+    # Resumed for a worse third epoch: the saved monitor and best score are taken up (a lost
+    # state would restart from -inf and make epoch 2 the best).
+    resumed = MatchingCheckpoint(dirpath=str(tmp_path), monitor="val/auc@20", mode="max",
+                                 save_last=True)
+    trainer = pl.Trainer(accelerator="cpu", max_epochs=3, logger=False,
+                         callbacks=[resumed, MatchingMetrics()], enable_progress_bar=False,
+                         enable_model_summary=False, num_sanity_val_steps=0)
+    data = DataLoader(torch.zeros(2, 1), batch_size=1)
+    trainer.fit(_ScriptedHomography({1}, losses), train_dataloaders=data, val_dataloaders=data,
+                ckpt_path=str(tmp_path / "last.ckpt"))
+    assert trainer.current_epoch == 3 and float(trainer.callback_metrics["val/h_auc@5"]) == 0.0
+    assert (resumed.monitor, resumed.mode) == ("val/h_auc@5", "max")
+    assert Path(resumed.best_model_path).name == "epoch=1-step=4.ckpt"
+    assert float(resumed.best_model_score) == 1.0
+
+
+def test_default_callbacks_train_on_homography_data_without_overrides(compose_cfg):
+    cfg = compose_cfg([])
+    checkpoint = hydra.utils.instantiate(cfg.callbacks.model_checkpoint)
+    metrics = hydra.utils.instantiate(cfg.callbacks.matching_metrics)
+    assert (checkpoint.homography_monitor, checkpoint.homography_mode) == ("val/h_auc@5", "max")
+    assert metrics.homography_ransac_px == 3.0
+    trainer = _fit(_ScriptedHomography({0}, [2.0, 1.0]), [checkpoint, metrics], epochs=2)
+    assert trainer.current_epoch == 2 and checkpoint.monitor == "val/h_auc@5"
+    assert Path(checkpoint.best_model_path).name == "epoch_000.ckpt"  # not the lower loss
+
+
 def test_last_checkpoint_is_the_last_epoch_even_when_it_is_not_the_best(tmp_path):
     losses = [1.0, 2.0, 3.0]  # only epoch 0 is ever the best
     ours = MatchingCheckpoint(dirpath=str(tmp_path / "ours"), filename="epoch_{epoch:03d}",

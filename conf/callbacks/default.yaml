@@ -5,7 +5,9 @@ model_checkpoint:
   filename: "epoch_{epoch:03d}"
   monitor: val/auc@20           # metric that selects the best checkpoint (logged by matching_metrics)
   mode: max
-  fallback_monitor: val/loss    # monitored instead when no matching_metrics callback runs (no poses)
+  homography_monitor: val/h_auc@5  # monitored instead when validation logs it and no pose AUC (data=homography)
+  homography_mode: max
+  fallback_monitor: val/loss    # monitored when validation logs neither (e.g. no matching_metrics callback)
   fallback_mode: min
   save_last: true               # also keep last.ckpt (for resuming)
   save_top_k: 1
@@ -13,6 +15,7 @@ model_checkpoint:
 matching_metrics:
   _target_: callbacks.matching_metrics.MatchingMetrics
   ransac_px: 1.0                # RANSAC threshold of the essential matrix, in pixels
+  homography_ransac_px: 3.0     # RANSAC threshold of the homography (homography pairs), in pixels
   output_dir: ${paths.output_dir}  # where metrics.json and test_pairs.csv are written after test
   model_name: ${hydra:runtime.choices.model}
   data_name: ${hydra:runtime.choices.data}

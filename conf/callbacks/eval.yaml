@@ -2,6 +2,7 @@
 matching_metrics:
   _target_: callbacks.matching_metrics.MatchingMetrics
   ransac_px: 1.0                # RANSAC threshold of the essential matrix, in pixels
+  homography_ransac_px: 3.0     # RANSAC threshold of the homography (homography pairs), in pixels
   output_dir: ${paths.output_dir}  # where metrics.json and test_pairs.csv are written
   model_name: ${hydra:runtime.choices.model}
   data_name: ${hydra:runtime.choices.data}
