@@ -23,6 +23,9 @@ ckpt_path: ${oc.select:ckpts.${hydra:runtime.choices.model},null}
 # a model not listed here).
 ckpts:
   lightglue: null
+  lightglue_pretrained: null   # none needed: the authors' weights (a .ckpt here evaluates a fine-tuned one)
+  lighterglue_pretrained: null
+  lightglue_finetune: null
   superglue: null
   dynamicglue: null
   dynamicglue_cpu: null

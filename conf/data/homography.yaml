@@ -8,8 +8,8 @@
 # Synthetic or tiny images (chessboard, phantom, horse, text, logo, color wheel) are left out.
 # Photographs, not pairs, are split, so test pairs show unseen scenes; with the default rule the
 # test photos are astronaut, camera, retina and the val photos coffee, motorcycle_left/right.
-# Pairs carry H_0to1 (no K / T_0to1): the metrics log {val,test}/h_auc@1/3/5, no pose AUC, so
-# train with callbacks.model_checkpoint.monitor=val/h_auc@5. Keep OpenCV's sample images for
+# Pairs carry H_0to1 (no K / T_0to1): the metrics log {val,test}/h_auc@1/3/5, no pose AUC, and
+# checkpoints then follow val/h_auc@5 by themselves (callbacks/checkpoint.py). Keep OpenCV's sample images for
 # evaluation only: python eval.py data=homography data.root=/usr/share/doc/opencv-doc/examples/data
 _target_: datamodules.homography.HomographyDataModule
 root: null                      # folder of photographs (searched recursively); null = skimage's
