@@ -1,47 +1,69 @@
 """Inference (and training-step) timings of the zoo's matchers, end to end from keypoints and
 descriptors to matches.
 
-    python bench/bench.py                                   # everything, into logs/bench/<timestamp>
-    python bench/bench.py --sizes 512 1024 --repeats 3 --matchers dynamicglue kornia_lightglue
+    python bench/bench.py                             # everything, into logs/bench/<timestamp>
+    python bench/bench.py --inputs real --sizes 512 1024 --repeats 3   # pretrained comparison
+    python bench/bench.py --inputs street --sizes 512 1024 --matchers dynamicglue kornia_lightglue
     python bench/bench.py --inputs random --allocator default   # synthetic inputs, one allocator
 
-Method: one process, a fixed thread count (``torch.set_num_threads``), matchers interleaved per
-size, ``--warmup`` untimed calls (they also absorb ``torch.compile``), then ``--repeats`` timed
-calls per matcher (median, p10, p90). Weights are random (untrained): the timings are those of
-the published sizes (9 layers, d = 256, 4 heads), not of trained models; for kornia's adaptive
+Two parts, chosen by ``--inputs`` (default ``street real``):
+
+**Random-weight tables** (``street`` or ``random``): they measure the architecture. Method: one
+process, a fixed thread count (``torch.set_num_threads``), matchers interleaved per size,
+``--warmup`` untimed calls (they also absorb ``torch.compile``), then ``--repeats`` timed calls
+per matcher (median, p10, p90). Weights are random (untrained): the timings are those of the
+published sizes (9 layers, d = 256, 4 heads), not of trained models; for kornia's adaptive
 LightGlue random weights make early stopping and pruning meaningless (its confidences are
 arbitrary), so that row is only indicative. DynamicGlue runs as ``fast`` (the dense fast path
 with the native C kernels of ``dg_plugin.native``: attention, graph formation, head), ``torch``
 (the same fast path in PyTorch operators only, as on a machine without a C compiler),
 ``compiled`` (the layers through ``torch.compile``) and ``pyg`` (PyG's ``TransformerConv``, the
-reference).
+reference). ``street``: three frames of a ``dg_plugin.sim`` street scene at 1920x960 (SIFT finds
+about 4900 keypoints there), 128-D RootSIFT from ``dg_plugin.features.extract``, the ``N``
+strongest keypoints per image (as a detector's ``max_keypoints=N``; padded with the right stereo
+view's strongest if a view has fewer), with static-scene projection labels for the training-step
+loss. Every learned matcher, kornia's LightGlue included, gets ``input_dim=128`` (a linear
+projection to d = 256). Rendered and extracted once into ``--cache`` (atomic write), so reruns
+start at once. ``random``: ``dg_plugin.synthetic`` pairs with 256-D descriptors, cut or padded
+to ``N``.
 
-Inputs (``--inputs``): ``street`` (default): three frames of a ``dg_plugin.sim`` street scene at
-1920x960 (SIFT finds about 4900 keypoints there), 128-D RootSIFT from
-``dg_plugin.features.extract``, the ``N`` strongest keypoints per image (as a detector's
-``max_keypoints=N``; padded with the right stereo view's strongest if a view has fewer), with
-static-scene projection labels for the training-step loss. Every learned matcher, kornia's
-LightGlue included, gets ``input_dim=128`` (a linear projection to d = 256). Rendered and
-extracted once into ``--cache`` (atomic write), so reruns start at once. ``random``:
-``dg_plugin.synthetic`` pairs with 256-D descriptors, cut or padded to ``N``.
+**Against the pretrained LightGlue** (``real``): DISK keypoints (the authors' weights) of real
+photographs, an easy pair and a viewpoint change: with Debian's ``opencv-doc``, two frames of
+``vtest.avi`` 0.2 s apart and ``graf1.png`` -> ``graf3.png``; otherwise (or ``--real-images
+skimage``) scikit-image's motorcycle stereo pair and ``astronaut`` -> a fixed homography warp of
+it. Upscaled to a longer side of 1280 px, DISK detects 4096 keypoints once (cached in
+``--cache``), each size keeps the ``N`` strongest (fewer where a view has fewer: no padding, the
+table gives the counts). Timed: the authors' LightGlue on DISK (``lightglue-disk``) in kornia
+(always) and ours (``load_matcher("lightglue-disk")``, when the zoo has it), each in its shipped
+adaptive mode (depth_confidence 0.95, width_confidence 0.99) and at full depth (both -1), with
+its ``stop`` layer and keypoints kept; and DynamicGlue ``fast`` at ``input_dim=128``, random
+weights unless ``--dynamicglue-weights``. A row whose first call takes more than
+``--slow-call-s`` gets at most ``--slow-repeats`` timed calls. Ratios: LightGlue ms /
+DynamicGlue ms (kornia's LightGlue; > 1: DynamicGlue is faster).
 
-Allocator (``--allocator``, default ``both``): the run in this process with glibc's defaults,
-then a fresh process (the variables are read at start-up only) with ``MALLOC_MMAP_THRESHOLD_``
-and ``MALLOC_TRIM_THRESHOLD_`` raised so freed memory stays in the heap, for
-``--tuned-matchers`` (default DynamicGlue and kornia's LightGlue, no training table).
+Allocator (``--allocator``, default ``both``): the random-weight run in this process with
+glibc's defaults, then a fresh process (the variables are read at start-up only) with
+``MALLOC_MMAP_THRESHOLD_`` and ``MALLOC_TRIM_THRESHOLD_`` raised so freed memory stays in the
+heap, for ``--tuned-matchers`` (default DynamicGlue and kornia's LightGlue, no training table,
+no real inputs).
 
-Peak memory: the resident set size above the one before the call, sampled every millisecond by a
-thread (``psutil``) during one extra, untimed call, after ``malloc_trim(0)`` has returned the
-allocator's cached free memory (else reused pages hide the growth); on CUDA
-``torch.cuda.max_memory_allocated``. CUDA, when present (and not ``--no-cuda``): the same
-inference table in fp32 and bf16 autocast, and the training step in fp32.
+Peak memory (random-weight tables): the resident set size above the one before the call,
+sampled every millisecond by a thread (``psutil``) during one extra, untimed call, after
+``malloc_trim(0)`` has returned the allocator's cached free memory (else reused pages hide the
+growth); on CUDA ``torch.cuda.max_memory_allocated``. CUDA, when present (and not
+``--no-cuda``): the same inference table in fp32 and bf16 autocast, the training step and the
+real inputs in fp32.
 
 Outputs in ``--out``: ``bench.csv`` (``model, variant, device, threads, num_keypoints, median_ms,
-p10_ms, p90_ms, peak_mem_mb, allocator``), ``train.csv`` (the same columns), ``bench.md``
-(tables; the ratio column is kornia LightGlue full depth's median over the row's median at the
-same N, device and allocator: > 1 is faster), ``bench.png`` (log-log time against keypoints).
-Defaults skip SuperGlue, our LightGlue and kornia's adaptive LightGlue at 4096 keypoints
-(``--skip``) so that ``make bench`` fits in about 10 minutes on 2 idle cores.
+p10_ms, p90_ms, peak_mem_mb, allocator``), ``train.csv`` (the same columns), ``real.csv``
+(:data:`REAL_COLUMNS`: ``pair, image_set, model, variant, weights, ..., keypoints0,
+keypoints1, repeats, median_ms, p10_ms, p90_ms, stop, kept, matches, allocator``), ``bench.md``
+(tables; the random-weight ratio column is kornia LightGlue full depth's median over the row's
+median at the same N, device and allocator: > 1 is faster), ``bench.png`` (log-log time against
+keypoints, random-weight rows). Defaults skip SuperGlue, our LightGlue and kornia's adaptive
+LightGlue at 4096 keypoints in the random-weight tables (``--skip``) and our pretrained
+LightGlue at 4096 in the comparison (``--real-skip``) so that ``make bench`` fits in about 10
+minutes on 2 idle cores.
 """
 
 from __future__ import annotations
@@ -237,6 +259,215 @@ def make_pair(n: int, index: int = 0, inputs: str = "street",
     raise ValueError(f"inputs must be 'street' or 'random', got {inputs!r}")
 
 
+# Real photographs (--inputs real) -----------------------------------------------------------
+
+# Debian's opencv-doc: vtest.avi (a static camera over a street with walking people, 768x576,
+# 10 fps) and graf1 / graf3 (a painted wall seen from two viewpoints, 800x640). Evaluation
+# images, never used for training.
+OPENCV_DATA = Path("/usr/share/doc/opencv-doc/examples/data")
+REAL_PAIRS = ("easy", "viewpoint")
+REAL_IMAGE_SETS = ("opencv", "skimage")
+DISK_DIM = 128
+# Longer image side for DISK: at 1280 px it finds more than 4096 maxima (window 5, score > 0)
+# in every view of both sets; the photographs are smaller, so they are upscaled.
+REAL_LONGER_SIDE = 1280
+REAL_MAX_KEYPOINTS = 4096  # detected once; each size keeps the N strongest
+REAL_CACHE_VERSION = 1
+EASY_INTERVAL_S = 0.2  # vtest.avi: two frames this far apart
+EASY_FIRST_FRAME = 0
+# The fallback viewpoint change: astronaut (512x512) warped by the homography taking its corners
+# to these (strong foreshortening and about 13 degrees of rotation).
+ASTRONAUT_WARPED_CORNERS = ((95, 30), (480, 120), (430, 395), (35, 485))
+
+
+def real_image_set(choice: str = "auto") -> str:
+    """``"opencv"`` when Debian's opencv-doc photographs are installed, else ``"skimage"``
+    (``choice`` forces one; forcing ``"opencv"`` without them fails)."""
+    available = all((OPENCV_DATA / name).is_file()
+                    for name in ("vtest.avi", "graf1.png", "graf3.png"))
+    if choice == "auto":
+        return "opencv" if available else "skimage"
+    if choice == "opencv" and not available:
+        raise FileNotFoundError(f"--real-images opencv needs Debian's opencv-doc photographs in "
+                                f"{OPENCV_DATA} (apt-get install opencv-doc); use skimage")
+    if choice not in REAL_IMAGE_SETS:
+        raise ValueError(f"real image set must be auto or one of {REAL_IMAGE_SETS}, got {choice!r}")
+    return choice
+
+
+def _video_frames(path: Path, first: int, interval_s: float
+                  ) -> tuple[list[np.ndarray], list[float], list[int]]:
+    """Two RGB frames of a video ``interval_s`` apart (rounded to whole frames), their times and
+    indices."""
+    import cv2
+
+    capture = cv2.VideoCapture(str(path))
+    fps = capture.get(cv2.CAP_PROP_FPS)
+    if not fps > 0:
+        raise ValueError(f"{path}: the video reports no frame rate")
+    indices = [first, first + max(1, round(interval_s * fps))]
+    frames = []
+    for index in range(indices[1] + 1):  # read in order: seeking is unreliable in some codecs
+        ok, frame = capture.read()
+        if not ok:
+            raise ValueError(f"{path}: could not read frame {index}")
+        if index in indices:
+            frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+    capture.release()
+    return frames, [index / fps for index in indices], indices
+
+
+def real_photographs(image_set: str) -> dict[str, dict[str, Any]]:
+    """``pair -> {"images": (rgb0, rgb1), "timestamps": (t0, t1), "names": (name0, name1)}`` of
+    the easy pair and the viewpoint change; uint8 ``(H, W, 3)`` RGB."""
+    import cv2
+
+    def read_rgb(path: Path) -> np.ndarray:
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise FileNotFoundError(f"cannot read {path}")
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+    if image_set == "opencv":
+        frames, times, indices = _video_frames(OPENCV_DATA / "vtest.avi", EASY_FIRST_FRAME,
+                                               EASY_INTERVAL_S)
+        return {
+            "easy": {"images": tuple(frames), "timestamps": tuple(times),
+                     "names": tuple(f"vtest.avi frame {i} ({t:.1f} s)"
+                                    for i, t in zip(indices, times))},
+            # Not a sequence: no time between them (t0 = t1, as for a stereo pair).
+            "viewpoint": {"images": (read_rgb(OPENCV_DATA / "graf1.png"),
+                                     read_rgb(OPENCV_DATA / "graf3.png")),
+                          "timestamps": (0.0, 0.0), "names": ("graf1.png", "graf3.png")}}
+    import skimage.data
+
+    data_dir = Path(skimage.data.__file__).parent
+    astronaut = skimage.data.astronaut()
+    height, width = astronaut.shape[:2]
+    corners = np.float32([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]])
+    homography = cv2.getPerspectiveTransform(corners, np.float32(ASTRONAUT_WARPED_CORNERS))
+    warped = cv2.warpPerspective(astronaut, homography, (width, height))
+    return {
+        "easy": {"images": (read_rgb(data_dir / "motorcycle_left.png"),
+                            read_rgb(data_dir / "motorcycle_right.png")),
+                 "timestamps": (0.0, 0.0),  # a stereo pair
+                 "names": ("motorcycle_left.png", "motorcycle_right.png")},
+        "viewpoint": {"images": (astronaut, warped), "timestamps": (0.0, 0.0),
+                      "names": ("astronaut", "astronaut, fixed homography warp")}}
+
+
+def _upscale(image: np.ndarray, longer_side: int) -> np.ndarray:
+    import cv2
+
+    height, width = image.shape[:2]
+    scale = longer_side / max(height, width)
+    return cv2.resize(image, (round(width * scale), round(height * scale)),
+                      interpolation=cv2.INTER_LINEAR if scale > 1 else cv2.INTER_AREA)
+
+
+def _disk_extractor() -> tuple[str, Callable[[np.ndarray], dict[str, np.ndarray]]]:
+    """DISK through ``dg_plugin.extract`` when it offers ``features="disk"``, else kornia's DISK
+    with the shipped weights; returns a name (part of the cache key) and
+    ``rgb -> {keypoints, descriptors, scores}`` with the strongest first."""
+    from dg_plugin import features as feature_module
+
+    if "disk" in getattr(feature_module, "FEATURES", ()):
+        import inspect
+
+        # kornia's detection settings below, where extract takes them.
+        accepted = inspect.signature(feature_module.extract).parameters
+        options = {key: value for key, value in (("nms_window", 5), ("detection_threshold", 0.0))
+                   if key in accepted}
+
+        def extract_with_dg_plugin(image: np.ndarray) -> dict[str, np.ndarray]:
+            out = feature_module.extract(image, features="disk",
+                                         max_keypoints=REAL_MAX_KEYPOINTS, **options)
+            scores = out["keypoint_scores"]
+            order = torch.argsort(scores, descending=True, stable=True)
+            return {"keypoints": out["keypoints"][order].numpy(),
+                    "descriptors": out["descriptors"][order].numpy(),
+                    "scores": scores[order].numpy()}
+        return "dg-extract", extract_with_dg_plugin
+
+    from kornia.feature import DISK
+
+    from dg_plugin.weights import load_weights
+
+    disk = DISK()
+    disk.load_state_dict(load_weights("disk")["extractor"])
+    disk.eval()
+
+    def extract_with_kornia(image: np.ndarray) -> dict[str, np.ndarray]:
+        tensor = torch.from_numpy(image).permute(2, 0, 1).float().div(255.0)[None]
+        with torch.inference_mode():
+            found = disk(tensor, n=REAL_MAX_KEYPOINTS, window_size=5, score_threshold=0.0,
+                         pad_if_not_divisible=True)[0]
+        order = torch.argsort(found.detection_scores, descending=True, stable=True)
+        return {"keypoints": found.keypoints[order].numpy(),
+                "descriptors": found.descriptors[order].numpy(),
+                "scores": found.detection_scores[order].numpy()}
+    return "kornia", extract_with_kornia
+
+
+def real_cache_path(cache_dir: Path, image_set: str, extractor: str) -> Path:
+    return cache_dir / (f"real_{image_set}_{REAL_LONGER_SIDE}px_disk{REAL_MAX_KEYPOINTS}_"
+                        f"{extractor}_v{REAL_CACHE_VERSION}.npz")
+
+
+def real_features(cache_dir: Path, image_set: str) -> dict[str, np.ndarray]:
+    """DISK keypoints (strongest first), 128-D descriptors, image sizes, times and names of both
+    views of both real pairs; extracted once, then read from ``cache_dir`` (atomic write).
+
+    Keys: ``{keypoints,descriptors,scores,image_size,timestamp,name}_{pair}{side}`` and
+    ``image_set``, ``extractor``.
+    """
+    from dg_plugin import features as feature_module
+
+    extractor_name = "dg-extract" if "disk" in getattr(feature_module, "FEATURES", ()) else "kornia"
+    path = real_cache_path(cache_dir, image_set, extractor_name)
+    if path.exists():
+        try:
+            with np.load(path) as cached:
+                return dict(cached)
+        except (OSError, ValueError) as error:  # a damaged cache is rebuilt, not trusted
+            print(f"bench.py: rebuilding unreadable input cache {path}: {error}", flush=True)
+    print(f"bench.py: DISK ({extractor_name}) on the {image_set} photographs at "
+          f"{REAL_LONGER_SIDE} px (once; cached in {path})", flush=True)
+    _, extract = _disk_extractor()
+    arrays: dict[str, np.ndarray] = {"image_set": np.str_(image_set),
+                                     "extractor": np.str_(extractor_name)}
+    for pair, content in real_photographs(image_set).items():
+        for side, image, timestamp, name in zip("01", content["images"], content["timestamps"],
+                                                content["names"]):
+            image = _upscale(image, REAL_LONGER_SIDE)
+            for key, value in extract(image).items():
+                arrays[f"{key}_{pair}{side}"] = value
+            arrays[f"image_size_{pair}{side}"] = np.asarray(image.shape[1::-1], np.float32)
+            arrays[f"timestamp_{pair}{side}"] = np.float64(timestamp)
+            arrays[f"name_{pair}{side}"] = np.str_(name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path, "wb") as handle:
+        np.savez(handle, **arrays)
+    return arrays
+
+
+def make_real_pair(n: int, pair: str, features: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The ``n`` strongest DISK keypoints per view of real pair ``pair`` (fewer where the view
+    has fewer: no padding), flat 0/1 layout, no intrinsics; ``t0 = t1`` unless a video."""
+    if pair not in REAL_PAIRS:
+        raise ValueError(f"real pair must be one of {REAL_PAIRS}, got {pair!r}")
+    out: dict[str, Any] = {}
+    for side in "01":
+        out[f"keypoints{side}"] = torch.from_numpy(
+            features[f"keypoints_{pair}{side}"][:n].astype(np.float32))
+        out[f"descriptors{side}"] = torch.from_numpy(
+            features[f"descriptors_{pair}{side}"][:n].astype(np.float32))
+        out[f"image_size{side}"] = torch.from_numpy(features[f"image_size_{pair}{side}"])
+        out[f"t{side}"] = torch.tensor(float(features[f"timestamp_{pair}{side}"]),
+                                       dtype=torch.float64)
+    return out
+
+
 def to_device(data: Any, device: str) -> Any:
     if isinstance(data, torch.Tensor):
         return data.to(device)
@@ -352,7 +583,7 @@ def _autocast(device: str, precision: str):
 
 
 def input_dim(args: argparse.Namespace) -> int:
-    return SIFT_DIM if args.inputs == "street" else DESCRIPTOR_DIM
+    return SIFT_DIM if args.arch_inputs == "street" else DESCRIPTOR_DIM
 
 
 def skipped(args: argparse.Namespace, model: str, variant: str, n: int | None = None) -> bool:
@@ -372,7 +603,7 @@ def bench_inference(args: argparse.Namespace, device: str, precision: str,
         built[model, variant] = (matcher.to(device).eval(), run)
     rows = []
     for n in args.sizes:
-        pair = to_device(make_pair(n, 0, args.inputs, args.cache), device)
+        pair = to_device(make_pair(n, 0, args.arch_inputs, args.cache), device)
         calls = {}
         for entry, (matcher, run) in built.items():
             if skipped(args, *entry, n):
@@ -416,7 +647,7 @@ def bench_training(args: argparse.Namespace, device: str, allocator: str
         matcher, _ = build_matcher(model, variant, input_dim(args))
         built[model, variant] = matcher.to(device).train()
     for n in args.train_sizes:
-        batch = to_device(collate_pairs([make_pair(n, index % (STREET_FRAMES - 1), args.inputs,
+        batch = to_device(collate_pairs([make_pair(n, index % (STREET_FRAMES - 1), args.arch_inputs,
                                                    args.cache)
                                          for index in range(args.train_batch)]), device)
         calls = {}
@@ -444,6 +675,185 @@ def bench_training(args: argparse.Namespace, device: str, allocator: str
             rows.append(row)
             print(f"train {row['model']:>11s} {row['variant']:>5s} {device:>5s} N={n:5d} "
                   f"B={args.train_batch} {row['median_ms']:9.1f} ms", flush=True)
+    return rows
+
+
+# Against the pretrained LightGlue (--inputs real) -------------------------------------------
+
+LIGHTGLUE_MODES = {"adaptive": dict(depth_confidence=0.95, width_confidence=0.99),  # shipped
+                   "full": dict(depth_confidence=-1.0, width_confidence=-1.0)}
+# model, variant: the pretrained LightGlue on DISK (ours through the zoo when it has it, and
+# kornia's, the implementation users run) and DynamicGlue's native fast path.
+REAL_MATCHERS = (("lightglue", "adaptive"), ("lightglue", "full"),
+                 ("kornia_lightglue", "adaptive"), ("kornia_lightglue", "full"),
+                 ("dynamicglue", "fast"))
+REAL_REFERENCE = "kornia_lightglue"  # the LightGlue of the ratio columns
+# Ours duplicates kornia's work with the same weights; at 4096 it would add about a minute to
+# make bench (as in the random-weight tables, where it is skipped at 4096 too).
+DEFAULT_REAL_SKIP = ("lightglue:adaptive@4096", "lightglue:full@4096")
+REAL_COLUMNS = ("pair", "image_set", "model", "variant", "weights", "device", "threads",
+                "num_keypoints", "keypoints0", "keypoints1", "repeats", "median_ms", "p10_ms",
+                "p90_ms", "stop", "kept", "matches", "allocator")
+
+
+def pretrained_kornia_lightglue(variant: str) -> torch.nn.Module:
+    """``kornia.feature.LightGlue`` with the authors' DISK weights (``dg_plugin.weights``, no
+    download) in mode ``variant`` (:data:`LIGHTGLUE_MODES`)."""
+    from kornia.feature import LightGlue as KorniaLightGlue
+
+    from dg_plugin.weights import load_weights
+
+    matcher = KorniaLightGlue(features=None, input_dim=DISK_DIM, **LIGHTGLUE_MODES[variant])
+    state_dict = load_weights("lightglue-disk")
+    for layer in range(matcher.conf.n_layers):  # the renames of kornia's own loader
+        for block in ("self_attn", "cross_attn"):
+            state_dict = {key.replace(f"{block}.{layer}.", f"transformers.{layer}.{block}."):
+                          value for key, value in state_dict.items()}
+    # The checkpoint's scalar log_assignment.{i}.r (all 1) is used by no implementation.
+    state_dict = {key: value for key, value in state_dict.items()
+                  if not (key.startswith("log_assignment.") and key.endswith(".r"))}
+    missing, unexpected = matcher.load_state_dict(state_dict, strict=False)
+    buffers = {name for name, _ in matcher.named_buffers()}
+    if unexpected or set(missing) - buffers:
+        raise ValueError(f"lightglue-disk does not fit kornia's LightGlue: missing "
+                         f"{sorted(set(missing) - buffers)}, unexpected {sorted(unexpected)}")
+    return matcher.eval()
+
+
+def pretrained_project_lightglue(variant: str) -> torch.nn.Module | None:
+    """Our LightGlue with the authors' DISK weights from the zoo (``load_matcher(
+    "lightglue-disk")``), or None while the zoo has no such entry."""
+    from dg_plugin import load_matcher
+
+    try:
+        return load_matcher("lightglue-disk", **LIGHTGLUE_MODES[variant]).matcher
+    except ValueError as error:
+        if "lightglue-disk" not in str(error):
+            raise
+        return None
+
+
+def build_dynamicglue(weights: str | None) -> tuple[torch.nn.Module, str]:
+    """DynamicGlue (default architecture, native fast path) at ``input_dim=128``: random weights,
+    or those of a checkpoint / exported folder / zoo name; and a label of the weights."""
+    if weights is None:
+        from dg_plugin.models.dynamicglue import DynamicGlue
+
+        torch.manual_seed(0)
+        return DynamicGlue(fast_path="fast", input_dim=DISK_DIM).eval(), "random"
+    from dg_plugin import load_matcher
+
+    matcher = load_matcher(weights).matcher
+    if getattr(matcher, "input_dim", None) != DISK_DIM:
+        raise ValueError(f"--dynamicglue-weights {weights}: the matcher takes descriptors of dim "
+                         f"{getattr(matcher, 'input_dim', None)}, DISK's are {DISK_DIM}")
+    return matcher.eval(), str(weights)
+
+
+def build_real_matchers(args: argparse.Namespace) -> dict[
+        tuple[str, str], tuple[torch.nn.Module, Callable[[dict], Any], str]]:
+    """``(model, variant) -> (module, pair -> output, weights label)`` of
+    :data:`REAL_MATCHERS`."""
+    built: dict[tuple[str, str], tuple[torch.nn.Module, Callable[[dict], Any], str]] = {}
+    for model, variant in REAL_MATCHERS:
+        if f"{model}:{variant}" in args.real_skip:
+            continue
+        if model == "lightglue":
+            matcher = pretrained_project_lightglue(variant)
+            if matcher is None:
+                print("bench.py: the zoo has no lightglue-disk yet; timing kornia's pretrained "
+                      "LightGlue only", flush=True)
+                continue
+            built[model, variant] = (matcher, matcher, "lightglue-disk")
+        elif model == "kornia_lightglue":
+            matcher = pretrained_kornia_lightglue(variant)
+
+            def run(pair: dict[str, Any], matcher: torch.nn.Module = matcher) -> Any:
+                return matcher({f"image{side}": {
+                    "keypoints": pair[f"keypoints{side}"][None],
+                    "descriptors": pair[f"descriptors{side}"][None],
+                    "image_size": pair[f"image_size{side}"][None]} for side in "01"})
+            built[model, variant] = (matcher, run, "lightglue-disk")
+        else:
+            matcher, label = build_dynamicglue(args.dynamicglue_weights)
+            built[model, variant] = (matcher, matcher, label)
+    return built
+
+
+def lightglue_diagnostics(out: dict[str, Any]) -> tuple[int | None, float | None]:
+    """LightGlue's ``stop`` (layers run) and the mean over both images of the keypoints still in
+    the last layer run (kornia: ``prune0/1``, ours: ``layers0/1``); None for other matchers."""
+    if out.get("stop") is None:
+        return None, None
+    stop = int(torch.as_tensor(out["stop"]).max())
+    for keys in (("prune0", "prune1"), ("layers0", "layers1")):
+        if keys[0] in out:
+            kept = []
+            for key in keys:
+                values = torch.as_tensor(out[key]).reshape(-1)
+                # The survivors carry the largest count (every value when nothing is pruned).
+                kept.append(int((values == values.max()).sum()) if values.numel() else 0)
+            return stop, sum(kept) / 2
+    return stop, None
+
+
+def bench_real(args: argparse.Namespace, device: str = "cpu") -> list[dict[str, Any]]:
+    """Median / p10 / p90 of the pretrained comparison on both real pairs at every size.
+
+    Matchers are interleaved per (pair, N); a row whose first call took more than
+    ``--slow-call-s`` gets at most ``--slow-repeats`` timed calls.
+    """
+    torch.set_num_threads(args.threads)
+    image_set = real_image_set(args.real_images)
+    features = real_features(args.cache, image_set)
+    built = build_real_matchers(args)
+    for module, _, _ in built.values():
+        module.to(device)
+    rows = []
+    for pair_name in REAL_PAIRS:
+        for n in args.sizes:
+            pair = to_device(make_real_pair(n, pair_name, features), device)
+            calls = {}
+            for entry, (_, run, _) in built.items():
+                if f"{entry[0]}:{entry[1]}@{n}" in args.real_skip:
+                    continue
+
+                def call(run: Callable[[dict], Any] = run) -> Any:
+                    with torch.inference_mode():
+                        out = run(pair)
+                    _synchronize(device)
+                    return out
+                calls[entry] = call
+            first_s: dict[tuple[str, str], float] = {}
+            outputs: dict[tuple[str, str], Any] = {}
+            times: dict[tuple[str, str], list[float]] = {entry: [] for entry in calls}
+            rounds = [False] * args.warmup + [True] * args.repeats
+            for index, timed in enumerate(rounds):
+                for entry, call in calls.items():
+                    slow = first_s.get(entry, 0.0) > args.slow_call_s
+                    if timed and slow and len(times[entry]) >= args.slow_repeats:
+                        continue
+                    start = time.perf_counter()
+                    outputs[entry] = call()
+                    elapsed = time.perf_counter() - start
+                    first_s.setdefault(entry, elapsed)
+                    if timed:
+                        times[entry].append(elapsed)
+            for entry in calls:
+                stop, kept = lightglue_diagnostics(outputs[entry])
+                matches0 = torch.as_tensor(outputs[entry]["matches0"])
+                row = {"pair": pair_name, "image_set": image_set, "model": entry[0],
+                       "variant": entry[1], "weights": built[entry][2], "device": device,
+                       "threads": torch.get_num_threads(), "num_keypoints": n,
+                       "keypoints0": int(pair["keypoints0"].shape[0]),
+                       "keypoints1": int(pair["keypoints1"].shape[0]),
+                       "repeats": len(times[entry]), **summarize(times[entry]),
+                       "stop": stop, "kept": kept, "matches": int((matches0 >= 0).sum()),
+                       "allocator": "tuned" if _tuned_env_active() else "default"}
+                rows.append(row)
+                print(f"{pair_name:>9s} {row['model']:>16s} {row['variant']:>8s} N={n:5d} "
+                      f"{row['median_ms']:9.1f} ms  [{row['p10_ms']:.1f}, {row['p90_ms']:.1f}]"
+                      f"  stop={stop} kept={kept} matches={row['matches']}", flush=True)
     return rows
 
 
@@ -502,22 +912,113 @@ def growth_table(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def real_ratios(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (pair, N, device): DynamicGlue's median, kornia's pretrained LightGlue's adaptive and
+    full-depth medians and stops, and the ratios ``LightGlue ms / DynamicGlue ms`` (> 1:
+    DynamicGlue is faster)."""
+    by_key = {(r["pair"], r["num_keypoints"], r["device"], r["model"], r["variant"]): r
+              for r in rows}
+    ratios = []
+    for pair, n, device in dict.fromkeys((r["pair"], r["num_keypoints"], r["device"])
+                                         for r in rows):
+        dynamicglue = by_key.get((pair, n, device, "dynamicglue", "fast"))
+        if dynamicglue is None:
+            continue
+        entry = {"pair": pair, "num_keypoints": n, "device": device, "dynamicglue": dynamicglue}
+        for variant in LIGHTGLUE_MODES:
+            reference = by_key.get((pair, n, device, REAL_REFERENCE, variant))
+            entry[variant] = reference
+            entry[f"x_{variant}"] = (reference["median_ms"] / dynamicglue["median_ms"]
+                                     if reference else None)
+        ratios.append(entry)
+    return ratios
+
+
+def _ms(row: dict[str, Any] | None) -> str:
+    if row is None:
+        return "-"
+    return f"{row['median_ms']:.1f} ({row['p10_ms']:.1f}-{row['p90_ms']:.1f})"
+
+
+def _cell(value: Any, digits: int = 0) -> str:
+    if value is None or value == "":
+        return "-"
+    return f"{float(value):.{digits}f}" if isinstance(value, float) else str(value)
+
+
+def real_markdown(rows: list[dict[str, Any]], note: str) -> list[str]:
+    """The section "Against the pretrained LightGlue (real DISK keypoints)" of ``bench.md``."""
+    lines = ["## Against the pretrained LightGlue (real DISK keypoints)", "", note, "",
+             "| pair | N | keypoints 0 / 1 | DynamicGlue fast ms (p10-p90) | LightGlue adaptive "
+             "ms (p10-p90) | stop | kept | LightGlue full ms (p10-p90) | stop | x adaptive | "
+             "x full |", "|" + "---|" * 11]
+    for entry in real_ratios(rows):
+        dynamicglue, adaptive, full = entry["dynamicglue"], entry["adaptive"], entry["full"]
+        lines.append("| " + " | ".join([
+            entry["pair"] + ("" if entry["device"] == "cpu" else f" ({entry['device']})"),
+            str(entry["num_keypoints"]),
+            f"{dynamicglue['keypoints0']} / {dynamicglue['keypoints1']}", _ms(dynamicglue),
+            _ms(adaptive), _cell(adaptive and adaptive["stop"]),
+            _cell(adaptive and adaptive["kept"]), _ms(full), _cell(full and full["stop"]),
+            _cell(entry["x_adaptive"], 2), _cell(entry["x_full"], 2)]) + " |")
+    lines += ["", "Every row (stop: layers run of 9; kept: keypoints per image in the last layer "
+                  "run, mean of the two images; matches: mutual matches above the filter "
+                  "threshold):", "",
+              "| pair | model | variant | weights | N | keypoints 0 / 1 | repeats | median ms | "
+              "p10 ms | p90 ms | stop | kept | matches |", "|" + "---|" * 13]
+    for row in rows:
+        lines.append("| " + " | ".join([
+            row["pair"], row["model"], row["variant"] + ("" if row["device"] == "cpu"
+                                                         else f" ({row['device']})"),
+            row["weights"], str(row["num_keypoints"]),
+            f"{row['keypoints0']} / {row['keypoints1']}", str(row["repeats"]),
+            f"{row['median_ms']:.1f}", f"{row['p10_ms']:.1f}", f"{row['p90_ms']:.1f}",
+            _cell(row["stop"]), _cell(row["kept"]), str(row["matches"])]) + " |")
+    lines.append("")
+    return lines
+
+
+def real_inputs_note(features: dict[str, np.ndarray], args: argparse.Namespace) -> str:
+    """What the real section measured: photographs, detector, weights, repeats."""
+    pairs = "; ".join(f"{pair}: {features[f'name_{pair}0']} -> {features[f'name_{pair}1']}"
+                      for pair in REAL_PAIRS)
+    weights = args.dynamicglue_weights or "random (its cost does not depend on them)"
+    return (f"Photographs: {features['image_set']} set ({pairs}), upscaled to a longer side of "
+            f"{REAL_LONGER_SIDE} px; DISK ({features['extractor']}, the authors' weights, "
+            f"window 5, score > 0) detected up to {REAL_MAX_KEYPOINTS} keypoints once, the N "
+            f"strongest per image are kept (a view with fewer keeps all: see 'keypoints'). "
+            f"LightGlue: the authors' DISK weights (lightglue-disk), kornia's implementation for "
+            f"the ratio columns, adaptive = the shipped depth_confidence 0.95 / width_confidence "
+            f"0.99, full = both -1. DynamicGlue: default architecture, native fast path, "
+            f"input_dim 128, weights {weights}. Median of {args.repeats} interleaved repeats "
+            f"after {args.warmup} warm-up(s); rows whose first call took more than "
+            f"{args.slow_call_s:g} s: at most {args.slow_repeats} (see 'repeats'). "
+            f"'x adaptive' / 'x full' = LightGlue ms / DynamicGlue ms (> 1: DynamicGlue is "
+            f"faster).")
+
+
 def write_markdown(path: Path, rows: list[dict], train_rows: list[dict],
-                   args: argparse.Namespace) -> None:
+                   args: argparse.Namespace, real_rows: list[dict] | None = None,
+                   real_note: str = "") -> None:
+    """``bench.md``: the random-weight tables of the architecture inputs (street / random) and,
+    with real rows, the section against the pretrained LightGlue."""
     lines = [f"# Matcher benchmark ({datetime.datetime.now():%Y-%m-%d %H:%M})", "",
              f"torch {torch.__version__}, {args.threads} threads, {os.cpu_count()} CPUs visible, "
              f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
-             f"load average {' '.join(f'{v:.1f}' for v in os.getloadavg())} at the end, "
-             f"median of {args.repeats} interleaved repeats after {args.warmup} warm-up(s). "
-             "Random (untrained) weights at the published sizes (9 layers, d=256, 4 heads; "
-             "SuperGlue 100 Sinkhorn iterations); kornia's adaptive LightGlue with random "
-             "weights stops and prunes arbitrarily, so its row means little. "
-             f"Inputs: {INPUT_NOTES[args.inputs]} "
-             "Peak MB: RSS above the pre-call RSS after malloc_trim (psutil, 1 ms sampling), CUDA: "
-             "max_memory_allocated. 'x kornia LG full': kornia full-depth median / row median "
-             "(> 1 is faster).", ""]
+             f"load average {' '.join(f'{v:.1f}' for v in os.getloadavg())} at the end.", ""]
+    if rows or train_rows:
+        lines += [
+            "Random-weight tables: they measure the architecture, not trained models. "
+            f"Median of {args.repeats} interleaved repeats after {args.warmup} warm-up(s). "
+            "Random (untrained) weights at the published sizes (9 layers, d=256, 4 heads; "
+            "SuperGlue 100 Sinkhorn iterations); kornia's adaptive LightGlue with random "
+            "weights stops and prunes arbitrarily, so its row means little. "
+            f"Inputs: {INPUT_NOTES[args.arch_inputs]} "
+            "Peak MB: RSS above the pre-call RSS after malloc_trim (psutil, 1 ms sampling), "
+            "CUDA: max_memory_allocated. 'x kornia LG full': kornia full-depth median / row "
+            "median (> 1 is faster).", ""]
     for (device, allocator) in sorted({(r["device"], r["allocator"]) for r in rows}):
-        lines += [f"## Inference, {device}, {allocator} allocator", ""]
+        lines += [f"## Inference, random weights, {device}, {allocator} allocator", ""]
         subset = [r for r in rows if r["device"] == device and r["allocator"] == allocator]
         lines += _markdown_table(subset, with_ratio=True)
         lines += ["", f"Growth per size step (median time ratio; linear = 2.0 per doubling) and "
@@ -525,11 +1026,13 @@ def write_markdown(path: Path, rows: list[dict], train_rows: list[dict],
         lines += growth_table(subset)
         lines.append("")
     for (device, allocator) in sorted({(r["device"], r["allocator"]) for r in train_rows}):
-        lines += [f"## Training step (forward + loss + backward, batch of "
+        lines += [f"## Training step, random weights (forward + loss + backward, batch of "
                   f"{args.train_batch} pairs), {device}, {allocator} allocator", ""]
         lines += _markdown_table([r for r in train_rows if r["device"] == device
                                   and r["allocator"] == allocator], with_ratio=False)
         lines.append("")
+    if real_rows:
+        lines += real_markdown(real_rows, real_note)
     path.write_text("\n".join(lines))
 
 
@@ -610,12 +1113,13 @@ def _write_plot_cv2(path: Path, series: dict[str, list[tuple[int, float]]]) -> N
     cv2.imwrite(str(path), image)
 
 
-def write_csv(path: Path, rows: list[dict]) -> None:
+def write_csv(path: Path, rows: list[dict], columns: tuple[str, ...] = COLUMNS) -> None:
+    """``rows`` as CSV with ``columns`` (floats with 3 decimals, None empty)."""
     with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=COLUMNS, extrasaction="ignore")
+        writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: (f"{v:.3f}" if isinstance(v, float) else v)
+            writer.writerow({k: (f"{v:.3f}" if isinstance(v, float) else "" if v is None else v)
                              for k, v in row.items()})
 
 
@@ -627,6 +1131,22 @@ def read_csv(path: Path) -> list[dict]:
                 row[key] = int(row[key])
             for key in ("median_ms", "p10_ms", "p90_ms", "peak_mem_mb"):
                 row[key] = float(row[key])
+            rows.append(row)
+    return rows
+
+
+def read_real_csv(path: Path) -> list[dict]:
+    """``real.csv`` back, with numbers as numbers (empty ``stop`` / ``kept``: None)."""
+    rows = []
+    with path.open() as handle:
+        for row in csv.DictReader(handle):
+            for key in ("threads", "num_keypoints", "keypoints0", "keypoints1", "repeats",
+                        "matches"):
+                row[key] = int(row[key])
+            for key in ("median_ms", "p10_ms", "p90_ms"):
+                row[key] = float(row[key])
+            row["stop"] = int(row["stop"]) if row["stop"] else None
+            row["kept"] = float(row["kept"]) if row["kept"] else None
             rows.append(row)
     return rows
 
@@ -645,12 +1165,33 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="model:variant entries to leave out at every size, or "
                              "model:variant@N at one size (default: SuperGlue, our LightGlue "
                              "and kornia's adaptive LightGlue at 4096, to fit 10 minutes)")
-    parser.add_argument("--inputs", choices=("street", "random"), default="street",
-                        help="street: SIFT (128-D RootSIFT) of rendered street frames, every "
-                             "learned matcher with a 128 -> 256 input projection; random: "
-                             "synthetic points pairs with 256-D descriptors")
+    parser.add_argument("--inputs", nargs="+", choices=("street", "random", "real"),
+                        default=["street", "real"],
+                        help="street / random (at most one): the random-weight tables of the "
+                             "architecture, on SIFT (128-D RootSIFT) of rendered street frames "
+                             "(every learned matcher with a 128 -> 256 input projection) or on "
+                             "synthetic pairs with 256-D descriptors; real: the comparison with "
+                             "the pretrained LightGlue on DISK keypoints of real photographs. "
+                             "Default: street real")
     parser.add_argument("--cache", type=Path, default=Path("logs/bench/cache"),
-                        help="folder of the cached street features")
+                        help="folder of the cached street and real-photograph features")
+    parser.add_argument("--real-images", choices=("auto",) + REAL_IMAGE_SETS, default="auto",
+                        help="photographs of --inputs real: opencv (Debian's opencv-doc: "
+                             "vtest.avi frames 0.2 s apart, graf1 -> graf3), skimage (its "
+                             "bundled motorcycle stereo pair, astronaut and a homography warp), "
+                             "auto: opencv when installed")
+    parser.add_argument("--dynamicglue-weights", default=None,
+                        help="--inputs real: DynamicGlue checkpoint, exported folder or zoo "
+                             "name to load (input_dim 128); default random weights")
+    parser.add_argument("--slow-call-s", type=float, default=3.0,
+                        help="--inputs real: a row whose first call takes longer gets at most "
+                             "--slow-repeats timed calls")
+    parser.add_argument("--slow-repeats", type=int, default=3,
+                        help="timed calls of the slow rows of --inputs real")
+    parser.add_argument("--real-skip", nargs="*", default=list(DEFAULT_REAL_SKIP),
+                        help="--inputs real: model:variant or model:variant@N entries to leave "
+                             "out (models lightglue, kornia_lightglue: adaptive / full; "
+                             "dynamicglue: fast); default: our LightGlue at 4096")
     parser.add_argument("--train-sizes", type=int, nargs="*", default=[512, 1024],
                         help="keypoints per image of the training-step table; none to skip")
     parser.add_argument("--train-batch", type=int, default=2, help="pairs per training batch")
@@ -668,7 +1209,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--no-cuda", action="store_true", help="skip CUDA even when present")
     parser.add_argument("--out", type=Path, default=None,
                         help="run folder, default logs/bench/<timestamp>")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    architecture = [inputs for inputs in args.inputs if inputs != "real"]
+    if len(set(architecture)) > 1:
+        parser.error("--inputs takes at most one of street and random")
+    args.arch_inputs = architecture[0] if architecture else None
+    args.real = "real" in args.inputs
+    return args
 
 
 def _tuned_env_active() -> bool:
@@ -710,25 +1257,45 @@ def main(argv: list[str] | None = None) -> None:
         subprocess.run([sys.executable, __file__, *argv, "--out", str(out)], env=env,
                        check=True)
         return
-    if args.inputs == "street":
+    if args.arch_inputs == "street":
         street_features(args.cache)  # render and extract once, before any timing
+    real_rows: list[dict] = []
+    real_note = ""
+    if args.real:
+        image_set = real_image_set(args.real_images)
+        print(f"bench.py: real photographs: the {image_set} set", flush=True)
+        real_note = real_inputs_note(real_features(args.cache, image_set), args)  # before timing
     if args.allocator in ("default", "both") or _tuned_env_active():
-        rows, train_rows = bench(args)
-    if args.allocator == "both":
+        if args.arch_inputs is not None:
+            rows, train_rows = bench(args)
+        if args.real:
+            for device in ["cpu"] + (["cuda"] if torch.cuda.is_available()
+                                     and not args.no_cuda else []):
+                real_rows += bench_real(args, device)
+    if args.allocator == "both" and args.arch_inputs is not None:
         tuned_out = out / "tuned"
         child_args = [*argv, "--allocator", "tuned", "--matchers", *args.tuned_matchers,
-                      "--skip", *args.skip, *TUNED_SKIP,
+                      "--skip", *args.skip, *TUNED_SKIP, "--inputs", args.arch_inputs,
                       "--train-sizes", "--out", str(tuned_out)]  # later options win
         subprocess.run([sys.executable, __file__, *child_args],
                        env={**os.environ, **TUNED_ALLOCATOR_ENV}, check=True)
         rows += read_csv(tuned_out / "bench.csv")
         if (tuned_out / "train.csv").exists():
             train_rows += read_csv(tuned_out / "train.csv")
-    write_csv(out / "bench.csv", rows)
-    write_csv(out / "train.csv", train_rows)
-    write_markdown(out / "bench.md", rows, train_rows, args)
-    write_plot(out / "bench.png", rows)
-    print(f"wrote {out}/bench.csv, train.csv, bench.md, bench.png", flush=True)
+    written = []
+    if args.arch_inputs is not None:
+        write_csv(out / "bench.csv", rows)
+        write_csv(out / "train.csv", train_rows)
+        written += ["bench.csv", "train.csv"]
+    if args.real:
+        write_csv(out / "real.csv", real_rows, REAL_COLUMNS)
+        written.append("real.csv")
+    write_markdown(out / "bench.md", rows, train_rows, args, real_rows, real_note)
+    written.append("bench.md")
+    if rows:
+        write_plot(out / "bench.png", rows)
+        written.append("bench.png")
+    print(f"wrote {', '.join(f'{out}/{name}' for name in written)}", flush=True)
 
 
 if __name__ == "__main__":

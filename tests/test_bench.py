@@ -1,4 +1,5 @@
-"""bench/bench.py: inputs (street cache, cut / pad to N), tables, CSV, allocator rerun, a tiny run."""
+"""bench/bench.py: inputs (street cache, cut / pad to N, real photographs), tables, CSV,
+allocator rerun, a tiny run of each part."""
 
 import csv
 import sys
@@ -173,3 +174,93 @@ def test_tiny_run_writes_csv_markdown_and_plot(tmp_path):
     import cv2
     image = cv2.imread(str(tmp_path / "bench.png"))
     assert image is not None and image.shape[0] > 100
+
+
+def test_make_bench_runs_the_script_in_bench_folder():
+    assert Path(bench.__file__).resolve() == ROOT / "bench" / "bench.py"
+    recipe = (ROOT / "Makefile").read_text().split("\nbench: setup\n", 1)[1].splitlines()[0]
+    assert recipe.split() == ["$(PY)", "bench/bench.py", "$(ARGS)"]
+    assert not (ROOT / "bench.py").exists()
+
+
+def test_real_image_set_falls_back_to_skimage_without_opencv_doc(monkeypatch, tmp_path):
+    monkeypatch.setattr(bench, "OPENCV_DATA", tmp_path)  # no vtest.avi / graf*.png there
+    assert bench.real_image_set("auto") == "skimage"
+    with pytest.raises(FileNotFoundError, match="opencv-doc"):
+        bench.real_image_set("opencv")
+    photographs = bench.real_photographs("skimage")
+    assert set(photographs) == set(bench.REAL_PAIRS)
+    original, warped = photographs["viewpoint"]["images"]
+    assert original.shape == warped.shape and not np.array_equal(original, warped)
+
+
+def test_lightglue_diagnostics_count_the_survivors_of_pruning():
+    # kornia: prune0/1 count the pruning steps a keypoint survived (+1); survivors have the max.
+    stop, kept = bench.lightglue_diagnostics({"stop": 4, "prune0": torch.tensor([[4, 4, 2, 1]]),
+                                              "prune1": torch.tensor([[4, 3, 4, 4, 4, 1]])})
+    assert stop == 4 and kept == (2 + 4) / 2
+    # ours at full depth: every keypoint went through all 9 layers.
+    stop, kept = bench.lightglue_diagnostics({"stop": torch.tensor([9]),
+                                              "layers0": torch.full((5,), 9),
+                                              "layers1": torch.full((3,), 9)})
+    assert stop == 9 and kept == 4.0
+    assert bench.lightglue_diagnostics({"matches0": torch.zeros(3)}) == (None, None)
+
+
+@pytest.fixture()
+def small_real(monkeypatch, tmp_path):
+    """DISK at 320 px with at most 128 keypoints instead of 1280 px and 4096."""
+    monkeypatch.setattr(bench, "REAL_LONGER_SIDE", 320)
+    monkeypatch.setattr(bench, "REAL_MAX_KEYPOINTS", 128)
+    return tmp_path
+
+
+def test_real_inputs_time_the_pretrained_lightglue_against_dynamicglue(small_real):
+    out = small_real / "run"
+    bench.main(["--inputs", "real", "--real-images", "skimage", "--sizes", "128",
+                "--repeats", "1", "--warmup", "0", "--allocator", "default",
+                "--real-skip", "lightglue:adaptive", "lightglue:full",
+                "--cache", str(small_real / "cache"), "--out", str(out)])
+    assert not (out / "bench.csv").exists()  # no random-weight tables asked for
+    cache = bench.real_cache_path(small_real / "cache", "skimage",
+                                  bench.real_features(small_real / "cache", "skimage")
+                                  ["extractor"].item())
+    assert cache.exists() and not list(cache.parent.glob("*.tmp"))
+    rows = {(r["pair"], r["model"], r["variant"]): r for r in bench.read_real_csv(out / "real.csv")}
+    assert set(rows) == {(pair, model, variant) for pair in bench.REAL_PAIRS
+                         for model, variant in (("kornia_lightglue", "adaptive"),
+                                                ("kornia_lightglue", "full"),
+                                                ("dynamicglue", "fast"))}
+    for row in rows.values():
+        assert row["image_set"] == "skimage" and row["num_keypoints"] == 128
+        assert 0 < row["keypoints0"] <= 128 and 0 < row["keypoints1"] <= 128
+        assert row["median_ms"] > 0 and row["repeats"] == 1
+    # The shipped adaptive mode stops early on the easy pair, full depth runs all 9 layers; and
+    # the authors' weights match most of the strongest keypoints of a stereo pair (random
+    # weights give next to none above the filter threshold).
+    adaptive = rows["easy", "kornia_lightglue", "adaptive"]
+    full = rows["easy", "kornia_lightglue", "full"]
+    assert adaptive["stop"] < 9 and adaptive["kept"] <= 128
+    assert full["stop"] == 9 and full["kept"] == (full["keypoints0"] + full["keypoints1"]) / 2
+    assert full["matches"] > 0.3 * min(full["keypoints0"], full["keypoints1"])
+    assert rows["easy", "dynamicglue", "fast"]["stop"] is None
+    text = (out / "bench.md").read_text()
+    assert "## Against the pretrained LightGlue (real DISK keypoints)" in text
+    assert "skimage set" in text
+    for pair in bench.REAL_PAIRS:
+        line = next(line for line in text.splitlines() if line.startswith(f"| {pair} | 128 |"))
+        cells = [cell.strip() for cell in line.split("|")[1:-1]]
+        dynamicglue = rows[pair, "dynamicglue", "fast"]["median_ms"]
+        for cell, variant in ((cells[-2], "adaptive"), (cells[-1], "full")):
+            lightglue = rows[pair, "kornia_lightglue", variant]["median_ms"]
+            assert float(cell) == pytest.approx(lightglue / dynamicglue, abs=0.006)
+        assert cells[5] == str(rows[pair, "kornia_lightglue", "adaptive"]["stop"])
+        assert cells[8] == "9"
+
+
+def test_dynamicglue_weights_must_take_disk_descriptors():
+    folder = ROOT / "tests" / "fixtures" / "tiny_dynamicglue"  # an exported model, input_dim 32
+    with pytest.raises(ValueError, match="dim 32, DISK's are 128"):
+        bench.build_dynamicglue(str(folder))
+    matcher, label = bench.build_dynamicglue(None)
+    assert label == "random" and matcher.input_dim == bench.DISK_DIM
