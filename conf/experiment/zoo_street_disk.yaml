@@ -28,9 +28,11 @@ data:
 trainer:
   max_epochs: 4                    # 4 x 35 steps of 8 pairs, the same for every model
 
-# Per-model settings (train.apply_model_overrides, exact name first): LightGlue from scratch at
-# DynamicGlue's CPU size and learning rate.
+# Per-model settings (train.apply_model_overrides, exact name first, else the longest prefix):
+# LightGlue from scratch at DynamicGlue's CPU size and learning rate; the fine-tuned one keeps
+# the authors' architecture (the empty entry stops the `lightglue` prefix from applying).
 model_overrides:
+  lightglue_finetune: {}
   lightglue:
     matcher_conf: {descriptor_dim: 128, n_layers: 5, num_heads: 4}
     optimizer: {lr: 1.0e-3}
