@@ -9,7 +9,12 @@ import pytest
 from tests.conftest import CONF_DIR, SMALL_DATA, SMALL_DG, small_model_overrides
 from train import train
 
-MODEL_CONFIGS = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
+# Full-size pretrained architectures (they cannot shrink): lightglue_pretrained runs in the
+# default suite; lightglue_finetune is the same config under another name and LighterGlue the
+# same class with other weights, so they run with the slow tests only.
+_SLOW_CONFIGS = {"lightglue_finetune", "lighterglue_pretrained"}
+MODEL_CONFIGS = [pytest.param(name, marks=pytest.mark.slow) if name in _SLOW_CONFIGS else name
+                 for name in sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))]
 
 
 @pytest.mark.parametrize("name", MODEL_CONFIGS)
