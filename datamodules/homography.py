@@ -308,18 +308,19 @@ class HomographyDataModule(PairDataModule):
         pair["photo"] = path
         return pair
 
-    def pairs_key(self) -> str:
-        """Hash of everything that fixes the generated pairs and their features."""
-        photos = {split: [[p.name, p.stat().st_size] for p in paths]
-                  for split, paths in self.photos().items()}
-        return config_key([photos, self.image_size, dataclasses.asdict(self.homography_config),
+    def pairs_key(self, split: str) -> str:
+        """Hash of everything that fixes the pairs of ``split`` and their features (the other
+        splits' sizes are not part of it: more training pairs keep the test cache)."""
+        photos = [[p.name, p.stat().st_size] for p in self.photos()[split]]
+        return config_key([split, photos, self.image_size,
+                           dataclasses.asdict(self.homography_config),
                            None if self.photometric_config is None
                            else dataclasses.asdict(self.photometric_config),
-                           self.hparams.crop_min_scale, self.hparams.seed, self.num_pairs,
+                           self.hparams.crop_min_scale, self.hparams.seed, self.num_pairs[split],
                            self.features_fn.key])
 
     def index_path(self, split: str) -> Path:
-        return self.cache_root / "pairs" / self.pairs_key() / f"{split}.json"
+        return self.cache_root / "pairs" / self.pairs_key(split) / f"{split}.json"
 
     def _records(self, split: str) -> list[dict[str, Any]]:
         """The split's pair records, generated (features extracted) on first use."""
@@ -354,8 +355,8 @@ class HomographyDataModule(PairDataModule):
     # -- Lightning -------------------------------------------------------------------------------
 
     def prepare_data(self) -> None:
-        for split in SPLITS:
-            self._records(split)
+        """Nothing: each split's pairs are generated (features extracted, atomically cached) in
+        :meth:`setup` for the stage that needs them, so ``eval.py`` extracts the test split only."""
 
     def _dataset(self, split: str) -> HomographyPairs:
         return HomographyPairs(self._records(split), self.hparams.match_px,

@@ -258,3 +258,20 @@ def test_callback_logs_homography_auc_and_no_pose_auc(homography_data, tmp_path)
     assert not any(key.startswith("val/auc@") for key in trainer.callback_metrics)
     rows = (tmp_path / "test_pairs.csv").read_text().splitlines()
     assert rows[0].split(",")[-1] == "homography_error" and len(rows) == 3
+
+
+def test_test_stage_extracts_the_test_split_only_and_its_cache_ignores_train_size(tmp_path):
+    def datamodule(num_train_pairs):
+        return HomographyDataModule(cache_dir=str(tmp_path), image_size=SIZE,
+                                    num_train_pairs=num_train_pairs, num_val_pairs=1,
+                                    num_test_pairs=1, batch_size=1)
+
+    dm = datamodule(4)
+    dm.prepare_data()
+    dm.setup("test")
+    assert dm.index_path("test").is_file()
+    assert not dm.index_path("train").exists() and not dm.index_path("val").exists()
+    features = sorted((tmp_path / "homography").rglob("*.npz"))
+    assert len(features) == 2  # the two images of the one test pair
+    assert datamodule(400).index_path("test") == dm.index_path("test")
+    assert datamodule(400).index_path("train") != dm.index_path("train")
