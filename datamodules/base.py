@@ -40,6 +40,24 @@ class EpochSeededSampler(Sampler[int]):
         return self.length
 
 
+SPLITS = ("train", "val", "test")
+# The splits each trainer entry point reads (Lightning's TrainerFn values).
+_STAGE_SPLITS = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",),
+                 "predict": ("test",)}
+
+
+def stage_splits(datamodule: LightningDataModule) -> tuple[str, ...]:
+    """The splits the attached trainer's current entry point needs; all three without one.
+
+    ``prepare_data`` runs before every ``trainer.fit`` / ``validate`` / ``test``, so a datamodule
+    that extracts and labels per split prepares only these: ``eval.py`` then costs the test
+    split, not the training data too.
+    """
+    trainer = getattr(datamodule, "trainer", None)
+    function = getattr(getattr(trainer, "state", None), "fn", None)
+    return _STAGE_SPLITS.get(getattr(function, "value", None), SPLITS)
+
+
 class PairDataModule(LightningDataModule):
     """Base of the datamodules that yield pair dicts (:mod:`dg_plugin.batching`).
 

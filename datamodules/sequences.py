@@ -39,7 +39,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from datamodules.base import PairDataModule
+from datamodules.base import PairDataModule, stage_splits
 from datamodules.street import CachedFeatures, SequenceLabels, StreetPairs, features_config, \
     config_key, label_paths
 from dg_plugin.depth import load_depth_file, make_depth_source, sanitize_depth
@@ -313,7 +313,7 @@ class SequenceDataModule(PairDataModule):
         self.label_config = LabelConfig(match_px=match_px, unmatchable_px=unmatchable_px,
                                         interpolation=interpolation)
         self.depth_source = make_depth_source("sgbm") if depth == "sgbm" else FrameDepth()
-        self._labelled: dict[str, list[SequenceLabels]] | None = None
+        self._labelled: dict[str, list[SequenceLabels]] = {}
         self.masks: dict[str, bool] = {}
         self.data_train: StreetPairs | None = None
         self.data_val: StreetPairs | None = None
@@ -456,18 +456,21 @@ class SequenceDataModule(PairDataModule):
         """Where masks of sequence ``name`` would be looked for (in the warning)."""
         return "no masks folder"
 
+    def _prepare_split(self, split: str) -> list[SequenceLabels]:
+        """Label the sequences of ``split`` that the cache lacks."""
+        if split not in self._labelled:
+            self._labelled[split] = [self._prepare_sequence(split, name, seq)
+                                     for name, seq in self.raw_sequences(split)]
+        return self._labelled[split]
+
     def prepare_data(self) -> None:
-        """Label whatever the cache lacks (nothing on a second run)."""
-        if self._labelled is not None:
-            return
-        labelled: dict[str, list[SequenceLabels]] = {}
-        for split in SPLITS:
-            labelled[split] = [self._prepare_sequence(split, name, seq)
-                               for name, seq in self.raw_sequences(split)]
-        if not labelled["train"] and not labelled["val"] and not labelled["test"]:
+        """Label whatever the cache lacks (nothing on a second run), for the splits of the
+        trainer's current stage (:func:`datamodules.base.stage_splits`)."""
+        if not self.available_sequences():
             raise ValueError(f"{self.dataset}: no sequences found under {self.root} "
                              f"(expected {self.root_help()})")
-        self._labelled = labelled
+        for split in stage_splits(self):
+            self._prepare_split(split)
 
     @property
     def report_path(self) -> Path:
@@ -477,9 +480,7 @@ class SequenceDataModule(PairDataModule):
 
     def sequences(self) -> list[SequenceLabels]:
         """Every labelled sequence of every split (prepares the cache first)."""
-        self.prepare_data()
-        assert self._labelled is not None
-        return [item for split in SPLITS for item in self._labelled[split]]
+        return [item for split in SPLITS for item in self._prepare_split(split)]
 
     def _dataset(self, split: str) -> StreetPairs:
         if not self.split_names(split):
@@ -487,9 +488,7 @@ class SequenceDataModule(PairDataModule):
                              f"{self.hparams[f'{split}_sequences']} is under {self.root} "
                              f"(sequences there: {', '.join(self.available_sequences())}); set "
                              f"data.{split}_sequences")
-        self.prepare_data()
-        assert self._labelled is not None
-        items = self._labelled[split]
+        items = self._prepare_split(split)
         paths = label_paths(items)
         if not paths:
             raise ValueError(f"{self.dataset}: the {split} split has no labelled pairs "

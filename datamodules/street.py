@@ -33,7 +33,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 from torch.utils.data import Dataset
 
-from datamodules.base import PairDataModule
+from datamodules.base import PairDataModule, stage_splits
 from dg_plugin.depth import make_depth_source
 from dg_plugin.features import extract, to_gray_uint8
 from dg_plugin.io import write_atomic
@@ -307,7 +307,7 @@ class StreetDataModule(PairDataModule):
                                         moving=MovingConfig(**dict(moving or {})))
         self.depth_source = make_depth_source(depth)
         self.scene = dict(scene or {})
-        self._labelled: dict[str, list[SequenceLabels]] | None = None
+        self._labelled: dict[str, list[SequenceLabels]] = {}
         self.data_train: StreetPairs | None = None
         self.data_val: StreetPairs | None = None
         self.data_test: StreetPairs | None = None
@@ -396,23 +396,25 @@ class StreetDataModule(PairDataModule):
              "summary": summary, "config": self._labels_config()}, indent=1, default=str))
         return SequenceLabels(split, name, seq, pairs, label_dir)
 
+    def _prepare_split(self, split: str) -> list[SequenceLabels]:
+        """Render, extract and label the sequences of ``split`` that the cache lacks."""
+        if split not in self._labelled:
+            self._labelled[split] = [self._prepare_sequence(split, i)
+                                     for i in range(self.num_sequences[split])]
+        return self._labelled[split]
+
     def prepare_data(self) -> None:
-        """Render, extract and label whatever the cache lacks (nothing on a second run)."""
-        if self._labelled is None:
-            self._labelled = {split: [self._prepare_sequence(split, i)
-                                      for i in range(self.num_sequences[split])]
-                              for split in SPLITS}
+        """Render, extract and label whatever the cache lacks (nothing on a second run), for
+        the splits of the trainer's current stage (:func:`datamodules.base.stage_splits`)."""
+        for split in stage_splits(self):
+            self._prepare_split(split)
 
     def sequences(self) -> list[SequenceLabels]:
         """Every labelled sequence of every split (prepares the cache first)."""
-        self.prepare_data()
-        assert self._labelled is not None
-        return [item for split in SPLITS for item in self._labelled[split]]
+        return [item for split in SPLITS for item in self._prepare_split(split)]
 
     def _dataset(self, split: str) -> StreetPairs:
-        self.prepare_data()
-        assert self._labelled is not None
-        paths = label_paths(self._labelled[split])
+        paths = label_paths(self._prepare_split(split))
         return StreetPairs(paths, moving="pipeline" if split == "train" else "gt")
 
     def setup(self, stage: str | None = None) -> None:

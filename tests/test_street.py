@@ -223,3 +223,26 @@ def test_moving_config_reaches_the_labels_and_their_cache_key(tmp_path):
     assert default._folders("train", 0)[2] != paper._folders("train", 0)[2]
     with pytest.raises(TypeError, match="trheshold"):
         StreetDataModule(cache_dir=str(tmp_path), **TINY, moving={"trheshold": 1.0})
+
+
+@pytest.mark.parametrize("stage, expected", [("test", ["test"]), ("fit", ["train", "val"]),
+                                             ("validate", ["val"]),
+                                             (None, ["train", "val", "test"])])
+def test_prepare_data_labels_only_the_splits_of_the_trainer_stage(monkeypatch, tmp_path,
+                                                                  stage, expected):
+    from types import SimpleNamespace
+
+    from lightning.pytorch.trainer.states import TrainerFn
+
+    prepared = []
+    monkeypatch.setattr(StreetDataModule, "_prepare_sequence",
+                        lambda self, split, index: prepared.append(split) or split)
+    dm = StreetDataModule(cache_dir=str(tmp_path), num_train_sequences=2, num_val_sequences=1,
+                          num_test_sequences=1)
+    if stage is not None:
+        dm.trainer = SimpleNamespace(state=SimpleNamespace(fn=TrainerFn(stage)))
+    dm.prepare_data()
+    assert sorted(set(prepared)) == sorted(expected)
+    assert prepared.count("train") == (2 if "train" in expected else 0)
+    dm.prepare_data()  # a second call prepares nothing again
+    assert len(prepared) == sum({"train": 2, "val": 1, "test": 1}[s] for s in expected)
