@@ -10,9 +10,6 @@ defaults:
 
 tags: [street, compare, disk]
 
-data:
-  num_train_sequences: 5           # as zoo_street_disk (the test split is the same either way)
-
 hydra:
   mode: MULTIRUN
   sweeper:
