@@ -165,16 +165,25 @@ def street_cache_path(cache_dir: Path) -> Path:
                         f"_v{STREET_CACHE_VERSION}.npz")
 
 
+def read_input_cache(path: Path) -> dict[str, np.ndarray] | None:
+    """The arrays of an input cache file; None when it is missing or damaged (rebuilt then)."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as cached:
+            return dict(cached)
+    except (OSError, ValueError) as error:  # a damaged cache is rebuilt, not trusted
+        print(f"bench.py: rebuilding unreadable input cache {path}: {error}", flush=True)
+        return None
+
+
 def street_features(cache_dir: Path) -> dict[str, np.ndarray]:
     """RootSIFT of the left (and, for padding, right) views of the street frames, with depth and
     poses; rendered and extracted once, then read from ``cache_dir`` (written atomically)."""
     path = street_cache_path(cache_dir)
-    if path.exists():
-        try:
-            with np.load(path) as cached:
-                return dict(cached)
-        except (OSError, ValueError) as error:  # a damaged cache is rebuilt, not trusted
-            print(f"bench.py: rebuilding unreadable input cache {path}: {error}", flush=True)
+    cached = read_input_cache(path)
+    if cached is not None:
+        return cached
     from dg_plugin.features import extract
     from dg_plugin.sim import StreetConfig, render_sequence
 
@@ -425,12 +434,9 @@ def real_features(cache_dir: Path, image_set: str) -> dict[str, np.ndarray]:
 
     extractor_name = "dg-extract" if "disk" in getattr(feature_module, "FEATURES", ()) else "kornia"
     path = real_cache_path(cache_dir, image_set, extractor_name)
-    if path.exists():
-        try:
-            with np.load(path) as cached:
-                return dict(cached)
-        except (OSError, ValueError) as error:  # a damaged cache is rebuilt, not trusted
-            print(f"bench.py: rebuilding unreadable input cache {path}: {error}", flush=True)
+    cached = read_input_cache(path)
+    if cached is not None:
+        return cached
     print(f"bench.py: DISK ({extractor_name}) on the {image_set} photographs at "
           f"{REAL_LONGER_SIDE} px (once; cached in {path})", flush=True)
     _, extract = _disk_extractor()

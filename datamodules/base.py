@@ -69,6 +69,19 @@ class PairDataModule(LightningDataModule):
     data_val: Dataset | None = None
     data_test: Dataset | None = None
 
+    def _dataset(self, split: str) -> Dataset:
+        """The dataset of ``split`` (``train`` / ``val`` / ``test``), built by the subclass."""
+        raise NotImplementedError
+
+    def setup(self, stage: str | None = None) -> None:
+        """Build the datasets the stage needs (:meth:`_dataset`), once each."""
+        if stage in (None, "fit") and self.data_train is None:
+            self.data_train = self._dataset("train")
+        if stage in (None, "fit", "validate") and self.data_val is None:
+            self.data_val = self._dataset("val")
+        if stage in (None, "test") and self.data_test is None:
+            self.data_test = self._dataset("test")
+
     def _loader(self, dataset: Dataset | None, shuffle: bool) -> DataLoader:
         if dataset is None:
             raise RuntimeError("call setup() with the right stage before asking for a dataloader")

@@ -362,10 +362,3 @@ class HomographyDataModule(PairDataModule):
         return HomographyPairs(self._records(split), self.hparams.match_px,
                                self.hparams.unmatchable_px)
 
-    def setup(self, stage: str | None = None) -> None:
-        if stage in (None, "fit") and self.data_train is None:
-            self.data_train = self._dataset("train")
-        if stage in (None, "fit", "validate") and self.data_val is None:
-            self.data_val = self._dataset("val")
-        if stage in (None, "test") and self.data_test is None:
-            self.data_test = self._dataset("test")

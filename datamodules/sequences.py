@@ -496,10 +496,3 @@ class SequenceDataModule(PairDataModule):
                              f"{items[0].label_dir.parent}")
         return StreetPairs(paths, moving="pipeline" if split == "train" else "auto")
 
-    def setup(self, stage: str | None = None) -> None:
-        if stage in (None, "fit") and self.data_train is None:
-            self.data_train = self._dataset("train")
-        if stage in (None, "fit", "validate") and self.data_val is None:
-            self.data_val = self._dataset("val")
-        if stage in (None, "test") and self.data_test is None:
-            self.data_test = self._dataset("test")

@@ -417,14 +417,6 @@ class StreetDataModule(PairDataModule):
         paths = label_paths(self._prepare_split(split))
         return StreetPairs(paths, moving="pipeline" if split == "train" else "gt")
 
-    def setup(self, stage: str | None = None) -> None:
-        if stage in (None, "fit") and self.data_train is None:
-            self.data_train = self._dataset("train")
-        if stage in (None, "fit", "validate") and self.data_val is None:
-            self.data_val = self._dataset("val")
-        if stage in (None, "test") and self.data_test is None:
-            self.data_test = self._dataset("test")
-
     def raw_sequences(self, split: str, num_frames: int = 80,
                       grades: Sequence[str] = ("low", "medium", "high"),
                       seed: int | None = None) -> list[tuple[str, CachedSequence]]:

@@ -43,6 +43,16 @@ DEFAULT_NMS_RADIUS = 2          # ALIKED, kornia's default
 DEFAULT_ALIKED_MODEL = "aliked-n16"
 
 
+def _as_channels_last(image: Any) -> np.ndarray:
+    """An array, or a ``([C,] H, W)`` tensor moved to the CPU as ``(H, W[, C])``."""
+    if isinstance(image, Tensor):
+        array = image.detach().cpu()
+        if array.dim() == 3:  # channels first
+            array = array.permute(1, 2, 0)
+        return array.numpy()
+    return np.asarray(image)
+
+
 def to_gray_uint8(image: Any) -> np.ndarray:
     """An image path, ``(H, W[, 3])`` array (RGB) or ``([1|3,] H, W)`` tensor -> ``(H, W)`` uint8.
 
@@ -55,13 +65,7 @@ def to_gray_uint8(image: Any) -> np.ndarray:
         if gray is None:
             raise FileNotFoundError(f"could not read an image from {image}")
         return gray
-    if isinstance(image, Tensor):
-        array = image.detach().cpu()
-        if array.dim() == 3:  # channels first
-            array = array.permute(1, 2, 0)
-        array = array.numpy()
-    else:
-        array = np.asarray(image)
+    array = _as_channels_last(image)
     if array.ndim == 3 and array.shape[-1] == 1:
         array = array[..., 0]
     if array.ndim == 3 and array.shape[-1] in (3, 4):
@@ -89,13 +93,8 @@ def to_rgb_float(image: Any) -> np.ndarray:
         if bgr is None:
             raise FileNotFoundError(f"could not read an image from {image}")
         array = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    elif isinstance(image, Tensor):
-        array = image.detach().cpu()
-        if array.dim() == 3:  # channels first
-            array = array.permute(1, 2, 0)
-        array = array.numpy()
     else:
-        array = np.asarray(image)
+        array = _as_channels_last(image)
     if array.ndim == 3 and array.shape[-1] in (3, 4):
         array = array[..., :3]
     elif array.ndim == 3 and array.shape[-1] == 1:
