@@ -95,6 +95,11 @@ def read_run(folder: str | Path) -> Run:
                    if key.startswith("test/")}
         # A NaN (json.loads reads it) would print as "nan"; it is shown as a missing value.
         metrics = {key: value for key, value in metrics.items() if not math.isnan(value)}
+        if metrics.get("num_moving_keypoints") == 0.0:
+            # Nothing moves in this test split (homography pairs): the moving ratios are
+            # undefined, shown as missing rather than as a measured 0.
+            metrics = {key: value for key, value in metrics.items()
+                       if key not in ("m_mov", "k_mov")}
     except (ValueError, TypeError, AttributeError) as error:
         raise ValueError(f"{metrics_path} is not a metrics file of MatchingMetrics "
                          f"({error})") from error

@@ -149,6 +149,17 @@ def test_rows_put_pretrained_lightglue_between_the_baselines_and_trained_models(
         "my_matcher", "other"]  # names not listed last, in job order
 
 
+def test_moving_ratios_are_missing_when_nothing_moves(tmp_path):
+    static = {**METRICS_MNN, "num_moving_keypoints": 0.0, "m_mov": 0.0, "k_mov": 0.0}
+    _run_folder(tmp_path, "0_mnn", "mnn", static, [1.0], [])
+    _run_folder(tmp_path, "1_dynamicglue", "dynamicglue",
+                {**METRICS_DG, "num_moving_keypoints": 10.0, "m_mov": 0.0}, [1.0], [])
+    table = comparison.format_markdown(comparison.find_runs(tmp_path))
+    rows = {row[0]: dict(zip(comparison.HEADER, row)) for row in _cells(table)}
+    assert rows["mnn"]["M_mov"] == rows["mnn"]["K_mov"] == "-"
+    assert rows["dynamicglue"]["M_mov"] == "0.00"  # something moves: a measured 0
+
+
 def test_a_nan_metric_is_shown_as_missing(tmp_path):
     _run_folder(tmp_path, "0_mnn", "mnn", {**METRICS_MNN, "auc@5": math.nan}, [1.0], [])
     table = comparison.format_markdown(comparison.find_runs(tmp_path))
