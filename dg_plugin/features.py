@@ -524,15 +524,13 @@ def extract(image: Any, features: str = "sift", max_keypoints: int | None = 2048
     """
     if features not in FEATURES:
         raise ValueError(f"unknown features {features!r}; valid: {', '.join(FEATURES)}")
-    resize = _check_resize(resize)
     if features in LEARNED_FEATURES:
-        if weights is not None:
-            raise ValueError(f"weights is an option of features='superpoint' only; the "
-                             f"{features} weights come from the installed wheels "
-                             f"(dg_plugin.weights)")
-        options = learned_options(features, max_keypoints, detection_threshold, device,
-                                  nms_window, model_name, nms_radius)
-        return _extract_learned([image], options, resize, batch_size=1)[0]
+        return extract_batch([image], features, batch_size=1, max_keypoints=max_keypoints,
+                             weights=weights, device=device,
+                             detection_threshold=detection_threshold, resize=resize,
+                             nms_window=nms_window, model_name=model_name,
+                             nms_radius=nms_radius)[0]
+    resize = _check_resize(resize)
     for option, value in (("detection_threshold", detection_threshold),
                           ("nms_window", nms_window), ("model_name", model_name),
                           ("nms_radius", nms_radius)):

@@ -40,6 +40,7 @@ from kornia.geometry.homography import symmetric_transfer_error
 from torch import Tensor
 
 from dg_plugin.batching import pair_slices
+from dg_plugin.homography import image_corners, warp_points
 
 EPIPOLAR_THRESHOLD = 5e-4
 """Squared symmetric epipolar distance (normalized coordinates) below which a match is correct."""
@@ -329,14 +330,6 @@ def _matched_indices(matches0: Tensor, num_keypoints1: int) -> tuple[Tensor, Ten
 # ----------------------------------------------------------------------------------------------
 
 
-def warp_keypoints(H: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``points (N, 2)`` pixels (x, y) moved by ``H (3, 3)``; ``(N, 2)`` float64."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    homogeneous = np.concatenate([points, np.ones((len(points), 1))], 1) @ np.asarray(
-        H, dtype=np.float64).T
-    return homogeneous[:, :2] / homogeneous[:, 2:]
-
-
 def homography_corner_error(H_est: np.ndarray, H_gt: np.ndarray,
                             image_size: Sequence[float]) -> float:
     """Mean distance in pixels between the four corners of image 0 moved by ``H_est`` and by
@@ -345,9 +338,8 @@ def homography_corner_error(H_est: np.ndarray, H_gt: np.ndarray,
     The corners are (0, 0), (W, 0), (W, H), (0, H) of ``image_size`` (W, H), as in glue-factory's
     HPatches evaluation (SuperGlue's uses W - 1, H - 1: a sub-pixel difference).
     """
-    width, height = float(image_size[0]), float(image_size[1])
-    corners = np.array([[0.0, 0.0], [width, 0.0], [width, height], [0.0, height]])
-    distances = np.linalg.norm(warp_keypoints(H_est, corners) - warp_keypoints(H_gt, corners),
+    corners = image_corners(image_size)
+    distances = np.linalg.norm(warp_points(H_est, corners)[0] - warp_points(H_gt, corners)[0],
                                axis=1)
     return float(distances.mean())
 
@@ -420,7 +412,7 @@ def homography_pair_statistics(
     index0, index1 = _matched_indices(matches0, kpts1.shape[0])
     matched_kpts0, matched_kpts1 = kpts0[index0], kpts1[index1]
     H_gt = H_0to1.numpy()
-    transfer = np.linalg.norm(warp_keypoints(H_gt, matched_kpts0.numpy())
+    transfer = np.linalg.norm(warp_points(H_gt, matched_kpts0.numpy())[0]
                               - matched_kpts1.to(torch.float64).numpy(), axis=1)
     num_correct = int((transfer < HOMOGRAPHY_CORRECT_PX).sum())
     H_est = estimate_homography(matched_kpts0, matched_kpts1, ransac_px)

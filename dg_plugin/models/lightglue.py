@@ -324,6 +324,21 @@ class LightGlue(Matcher):
         if weights is not None:
             self.load_state_dict(load_pretrained_state_dict(weights), strict=True)
 
+    @staticmethod
+    def architecture_conf(conf: dict[str, Any]) -> dict[str, Any]:
+        """``conf`` with ``weights`` replaced by the architecture and settings they fix.
+
+        For a model whose weights come from a checkpoint (a fine-tuned pretrained LightGlue):
+        it is built without reading the authors' file, which the checkpoint overwrites anyway,
+        so the weights package is not needed to load it.
+        """
+        if conf.get("weights") is None:
+            return dict(conf)
+        settings = lightglue_settings(conf["weights"], **{
+            key: conf.get(key) for key in (*ARCHITECTURE_FIELDS, "filter_threshold",
+                                           "depth_confidence", "width_confidence")})
+        return {**{k: v for k, v in conf.items() if k != "weights"}, **settings}
+
     # Adaptivity -----------------------------------------------------------------------------
 
     def _adaptive(self) -> bool:
