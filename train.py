@@ -97,6 +97,27 @@ def resolve_ckpt_path(ckpt_path: str | None, search_dirs: list[str | Path]) -> s
     return str(ckpt_path)
 
 
+def init_weights(model: L.LightningModule, source: str) -> None:
+    """Copy the matcher weights of ``source`` (a checkpoint, an exported folder or a zoo name,
+    anything :func:`dg_plugin.load_matcher` takes) into ``model.matcher``: a new run that starts
+    from them, with a fresh optimizer and step count (unlike ``ckpt_path``, which resumes).
+
+    Raises:
+        FileNotFoundError / ValueError: ``source`` is neither a file, a folder nor a zoo name.
+        ArchitectureMismatchError: its weights do not fit the configured matcher (names the keys).
+    """
+    from dg_plugin.api import check_state_dict, load_matcher
+
+    source_path = Path(source)
+    if not source_path.exists() and ("/" in str(source) or str(source).endswith(".ckpt")):
+        raise FileNotFoundError(f"init_from {source} does not exist")
+    state_dict = load_matcher(source).matcher.state_dict()
+    check_state_dict(model.matcher, state_dict, str(source),
+                     getattr(model, "hparams", {}).get("matcher_conf", {}) or {})
+    model.matcher.load_state_dict(state_dict)
+    log.info("Initialised the matcher from %s (%d tensors)", source, len(state_dict))
+
+
 def train(cfg: DictConfig) -> dict[str, float]:
     """Fit (when the matcher is trainable) and test the configured matcher.
 
@@ -120,6 +141,8 @@ def train(cfg: DictConfig) -> dict[str, float]:
 
     given_ckpt = resolve_ckpt_path(cfg.get("ckpt_path"),
                                    [cfg.paths.output_dir, Path(cfg.paths.log_dir) / cfg.task_name])
+    if cfg.get("init_from") and given_ckpt is None:
+        init_weights(model, str(cfg.init_from))
     trainable = bool(getattr(model, "trainable", True))
     fitted = False
     if cfg.get("train") and trainable:

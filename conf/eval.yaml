@@ -29,6 +29,7 @@ ckpts:
   superglue: null
   dynamicglue: null
   dynamicglue_cpu: null
+  dynamicglue_disk: null        # none needed: the shipped release weights
   dynamicglue_no_edge_features: null
   dynamicglue_no_time: null
   dynamicglue_no_pair_norm: null

@@ -18,4 +18,5 @@ seed: 42                  # seeds python, numpy and torch (workers too); null fo
 train: true               # fit the model (skipped for matchers with nothing to train)
 test: true                # test after fitting, with the best checkpoint
 ckpt_path: null           # a checkpoint to resume from, or `last` for the newest last.ckpt
+init_from: null           # start from these matcher weights (checkpoint / exported folder / zoo name), new optimizer; ignored when ckpt_path resumes
 optimized_metric: test/auc@10  # the value main() returns to sweepers (Optuna etc.)

@@ -18,6 +18,7 @@ ckpts:                    # model choice -> checkpoint for multiruns (others: +c
   superglue: null
   dynamicglue: null
   dynamicglue_cpu: null
+  dynamicglue_disk: null        # none needed: the shipped release weights
 ckpt_sweep: null          # a train.py multirun folder: model X uses *_X/checkpoints/last.ckpt
 allow_untrained: false    # run a learned matcher with random weights (smoke tests only)
 matcher_overrides: null   # matcher arguments over the checkpoint's, e.g. {filter_threshold: 0.01}

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import importlib.util
 import json
 import logging
@@ -68,7 +69,7 @@ from torch.utils.data import Dataset
 from datamodules.base import PairDataModule
 from datamodules.street import CachedFeatures, config_key, features_config, read_features
 from dg_plugin.homography import HomographyConfig, PhotometricConfig, homography_gt_matches, \
-    make_homography_pair
+    make_homography_pair, make_homography_views, relative_homography
 from dg_plugin.io import write_atomic
 
 log = logging.getLogger(__name__)
@@ -237,6 +238,10 @@ class HomographyDataModule(PairDataModule):
         match_px, unmatchable_px: ground-truth radii, pixels.
         seed: base seed of the pairs and of the training shuffle.
         batch_size, num_workers, pin_memory: DataLoader settings.
+        train_views: 0 = every training pair is two new images (as val / test); ``V >= 2`` =
+            training pairs are all pairs of ``V`` views of one crop
+            (:func:`~dg_plugin.homography.make_homography_views`), ``V (V - 1) / 2`` pairs per
+            ``V`` extractions; view group ``g`` uses training photograph ``g mod n``.
     """
 
     def __init__(self, cache_dir: str, root: str | None = None,
@@ -248,7 +253,7 @@ class HomographyDataModule(PairDataModule):
                  homography: Mapping[str, Any] | None = None,
                  photometric: Mapping[str, Any] | bool | None = True, match_px: float = 3.0,
                  unmatchable_px: float = 5.0, seed: int = 0, batch_size: int = 8,
-                 num_workers: int = 0, pin_memory: bool = False) -> None:
+                 num_workers: int = 0, pin_memory: bool = False, train_views: int = 0) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)
         if len(image_size) != 2 or min(int(v) for v in image_size) <= 0:
@@ -256,6 +261,10 @@ class HomographyDataModule(PairDataModule):
         if match_px > unmatchable_px:
             raise ValueError(f"match_px ({match_px}) must not exceed unmatchable_px "
                              f"({unmatchable_px})")
+        if int(train_views) == 1 or int(train_views) < 0:
+            raise ValueError(f"train_views must be 0 (two images per pair) or >= 2, got "
+                             f"{train_views}")
+        self.train_views = int(train_views)
         self.num_pairs = {"train": int(num_train_pairs), "val": int(num_val_pairs),
                           "test": int(num_test_pairs)}
         for split, count in self.num_pairs.items():
@@ -317,7 +326,8 @@ class HomographyDataModule(PairDataModule):
                            None if self.photometric_config is None
                            else dataclasses.asdict(self.photometric_config),
                            self.hparams.crop_min_scale, self.hparams.seed, self.num_pairs[split],
-                           self.features_fn.key])
+                           self.features_fn.key]
+                          + ([self.train_views] if split == "train" and self.train_views else []))
 
     def index_path(self, split: str) -> Path:
         return self.cache_root / "pairs" / self.pairs_key(split) / f"{split}.json"
@@ -332,9 +342,16 @@ class HomographyDataModule(PairDataModule):
                     return records
             except (ValueError, KeyError, TypeError):
                 log.warning("pair index %s is unreadable; generating it again", path)
-        records, photos = [], {}
         log.info("Generating %d %s homography pairs into %s", self.num_pairs[split], split,
                  path.parent)
+        records = self._view_records(split) if split == "train" and self.train_views \
+            else self._pair_records(split)
+        write_atomic(path, json.dumps(records, indent=1))
+        return records
+
+    def _pair_records(self, split: str) -> list[dict[str, Any]]:
+        """Records of pairs of two new images each (features extracted and cached)."""
+        records, photos = [], {}
         for index in range(self.num_pairs[split]):
             photo_path = self._photo(split, index)
             if photo_path not in photos:
@@ -349,7 +366,35 @@ class HomographyDataModule(PairDataModule):
                             "image_size0": list(self.image_size),
                             "image_size1": list(self.image_size),
                             "features0": files[0], "features1": files[1]})
-        write_atomic(path, json.dumps(records, indent=1))
+        return records
+
+    def _view_records(self, split: str) -> list[dict[str, Any]]:
+        """Records of the pairs of view groups (``train_views``), each view extracted once."""
+        views = self.train_views
+        combos = list(itertools.combinations(range(views), 2))
+        records: list[dict[str, Any]] = []
+        photos: dict[Path, np.ndarray] = {}
+        group = 0
+        while len(records) < self.num_pairs[split]:
+            photo_path = self._photo(split, group)
+            if photo_path not in photos:
+                photos[photo_path] = read_photo(photo_path)
+            made = make_homography_views(photos[photo_path], self.image_size,
+                                         [*self.pair_seed(split, group), views], views,
+                                         self.homography_config, self.photometric_config,
+                                         self.hparams.crop_min_scale)
+            files = []
+            for image in made["images"]:
+                self.features_fn(image)
+                files.append(str(self.features_fn.path(image)))
+            for a, b in combos[: self.num_pairs[split] - len(records)]:
+                records.append({"name": f"{split}_g{group:05d}_{a:02d}_{b:02d}_{photo_path.stem}",
+                                "photo": str(photo_path),
+                                "H_0to1": relative_homography(made["H"][a], made["H"][b]).tolist(),
+                                "image_size0": list(self.image_size),
+                                "image_size1": list(self.image_size),
+                                "features0": files[a], "features1": files[b]})
+            group += 1
         return records
 
     # -- Lightning -------------------------------------------------------------------------------

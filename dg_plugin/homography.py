@@ -210,6 +210,43 @@ def make_homography_pair(photo: np.ndarray, image_size: Sequence[int], seed: Seq
     return {"image0": image0, "image1": image1, "H_0to1": H_0to1}
 
 
+def make_homography_views(photo: np.ndarray, image_size: Sequence[int],
+                          seed: Sequence[int] | int, num_views: int,
+                          homography: HomographyConfig = HomographyConfig(),
+                          photometric: PhotometricConfig | None = PhotometricConfig(),
+                          crop_min_scale: float = 0.6) -> dict[str, Any]:
+    """``num_views`` homographic views of one random crop of a photograph, a pure function of
+    ``seed``: view 0 is the crop itself, view ``k`` the crop warped by its own sampled homography,
+    each with independent photometric changes. Any two views ``a``, ``b`` form a pair with
+    ``H_a_to_b = H[b] @ inv(H[a])``, so ``V`` extracted views give ``V (V - 1) / 2`` pairs.
+
+    Returns:
+        ``{"images": [uint8 arrays of size image_size], "H": (V, 3, 3) float64}`` with
+        ``x_k ~ H[k] x_crop``.
+    """
+    if int(num_views) < 2:
+        raise ValueError(f"num_views must be >= 2 to form a pair, got {num_views}")
+    rng = np.random.default_rng(seed)
+    size = (int(image_size[0]), int(image_size[1]))
+    crop = random_crop(np.asarray(photo), size, rng, crop_min_scale)
+    images, Hs = [], []
+    for view in range(int(num_views)):
+        H = np.eye(3) if view == 0 else sample_homography(size, homography, rng)
+        image = crop if view == 0 else cv2.warpPerspective(
+            crop, H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if photometric is not None:
+            image = photometric_augment(image, photometric, rng)
+        images.append(image)
+        Hs.append(H)
+    return {"images": images, "H": np.stack(Hs)}
+
+
+def relative_homography(H_a: np.ndarray, H_b: np.ndarray) -> np.ndarray:
+    """``H_a_to_b`` from two views' homographies of a common frame, normalised to ``H[2, 2] = 1``."""
+    H = np.asarray(H_b, dtype=np.float64) @ np.linalg.inv(np.asarray(H_a, dtype=np.float64))
+    return H / H[2, 2]
+
+
 def _inside(points: np.ndarray, valid: np.ndarray, image_size: Sequence[float]) -> np.ndarray:
     # Pixel centres are integers, so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5].
     with np.errstate(invalid="ignore"):

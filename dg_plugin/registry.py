@@ -31,6 +31,14 @@ _PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
     "lightglue-disk": ("lightglue", {"weights": "disk"}),
     "lightglue-aliked": ("lightglue", {"weights": "aliked"}),
     "lighterglue-xfeat": ("lightglue", {"weights": "xfeat"}),
+    # Ours, shipped in the package (docs/models.md): the architecture is read from the weights'
+    # config.json when the name is resolved (dg_plugin.models.dynamicglue.release_preset).
+    "dynamicglue-disk": ("dynamicglue", {"weights": "disk"}),
+}
+# Presets whose arguments come from shipped files: name -> "module:function" of weights ->
+# (fixed arguments, overridable defaults).
+_FILE_PRESETS: dict[str, str] = {
+    "dynamicglue-disk": "dg_plugin.models.dynamicglue:release_preset",
 }
 _DATAMODULES: dict[str, Any] = {
     "points": "datamodules.points:PointsDataModule",
@@ -114,11 +122,14 @@ def resolve_matcher(name: str, **kwargs: Any) -> tuple[str, dict[str, Any]]:
     if name not in _PRESETS:
         return name, dict(kwargs)
     matcher, preset = _PRESETS[name]
+    defaults: dict[str, Any] = {}
+    if name in _FILE_PRESETS:
+        preset, defaults = _resolve(_FILE_PRESETS, name)(preset["weights"])
     for key, value in preset.items():
         if key in kwargs and kwargs[key] != value:
             raise ValueError(f"matcher {name!r} is {matcher!r} with {key}={value!r}; got "
                              f"{key}={kwargs[key]!r} (use {matcher!r} for other {key})")
-    return matcher, {**preset, **kwargs}
+    return matcher, {**defaults, **preset, **kwargs}
 
 
 def list_datamodules() -> list[str]:

@@ -275,3 +275,52 @@ def test_test_stage_extracts_the_test_split_only_and_its_cache_ignores_train_siz
     assert len(features) == 2  # the two images of the one test pair
     assert datamodule(400).index_path("test") == dm.index_path("test")
     assert datamodule(400).index_path("train") != dm.index_path("train")
+
+
+# Multi-view training pairs ----------------------------------------------------------------------
+
+def test_views_relative_homography_maps_view_a_onto_view_b():
+    from dg_plugin.homography import make_homography_views, relative_homography
+
+    rng = np.random.default_rng(3)
+    photo = cv2.GaussianBlur(rng.integers(0, 255, (300, 400, 3), dtype=np.uint8), (0, 0), 2.0)
+    made = make_homography_views(photo, SIZE, 7, 4, photometric=None)
+    assert len(made["images"]) == 4 and np.allclose(made["H"][0], np.eye(3))
+    for a, b in ((1, 2), (0, 3), (3, 1)):
+        H_ab = relative_homography(made["H"][a], made["H"][b])
+        # Warping view a by H_ab reproduces view b where both see the crop.
+        warped = cv2.warpPerspective(made["images"][a], H_ab, SIZE, flags=cv2.INTER_LINEAR)
+        mask = cv2.warpPerspective(np.ones(SIZE[::-1], np.uint8), H_ab, SIZE) > 0
+        mask &= cv2.warpPerspective(np.ones(SIZE[::-1], np.uint8), made["H"][b], SIZE) > 0
+        mask = cv2.erode(mask.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+        assert mask.sum() > 0.2 * mask.size
+        diff = np.abs(warped.astype(float) - made["images"][b].astype(float))[mask]
+        assert np.median(diff) < 3.0, (a, b, np.median(diff))
+        # and differs from the unwarped view (the test would pass trivially otherwise)
+        assert np.median(np.abs(made["images"][a].astype(float)
+                                - made["images"][b].astype(float))[mask]) > 6.0
+    with pytest.raises(ValueError, match="num_views"):
+        make_homography_views(photo, SIZE, 0, 1)
+
+
+def test_train_views_share_extractions(tmp_path):
+    dm = HomographyDataModule(cache_dir=str(tmp_path), image_size=SIZE, num_train_pairs=8,
+                              num_val_pairs=0, num_test_pairs=0, batch_size=2, train_views=4,
+                              features={"name": "sift", "max_keypoints": 256})
+    dm.setup("fit")
+    records = dm.data_train.records
+    assert len(records) == 8                      # 6 pairs of group 0 + 2 of group 1
+    files = {r[f"features{s}"] for r in records for s in "01"}
+    assert len(files) == 4 + 3                    # group 0: 4 views; group 1: views 0-2 used
+    assert len(list((tmp_path / "homography" / "features").rglob("*.npz"))) == 8
+    # Labels follow the relative homography: a matched keypoint lands within match_px.
+    pair = dm.data_train[3]
+    H = pair["H_0to1"].double().numpy()
+    gt0 = pair["gt_matches0"].numpy()
+    matched = gt0 >= 0
+    assert matched.sum() > 10
+    projected, _ = warp_points(H, pair["keypoints0"].double().numpy()[matched])
+    error = np.linalg.norm(projected - pair["keypoints1"].double().numpy()[gt0[matched]], axis=1)
+    assert error.max() <= 3.0 + 1e-6
+    with pytest.raises(ValueError, match="train_views"):
+        HomographyDataModule(cache_dir=str(tmp_path), train_views=1)

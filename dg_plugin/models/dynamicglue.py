@@ -24,7 +24,9 @@ and the eigen-decomposition's gradient is unbounded at repeated eigenvalues).
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -45,6 +47,11 @@ from dg_plugin.native import head as native_head
 from dg_plugin.models.base import Matcher, check_heads, check_pair_inputs, input_projection
 
 EDGE_DIM = 5
+SHIPPED = {"disk": "dynamicglue-disk"}
+"""Shipped weights (``weights=``) -> folder below ``dg_plugin/pretrained/`` (docs/models.md)."""
+ARCHITECTURE_FIELDS = ("descriptor_dim", "input_dim", "n_layers", "num_heads", "edge_features",
+                       "use_time", "pair_norm", "iterative")
+"""Constructor arguments fixed by a set of weights (the others are inference settings)."""
 # Fixed affine scaling of the raw edge features before the attention layers. The raw features
 # span very different ranges (log-distances about -18..9 with eps 1e-8, weight sums up to the
 # keypoint count); at TransformerConv's initial weights they would swamp the node features.
@@ -206,6 +213,9 @@ class DynamicGlue(Matcher):
             incoming edges of a type, PyG otherwise. ``"compiled"``: ``"auto"`` with the
             inference layers run through ``torch.compile`` (needs a C++ compiler on CPU; the
             first call compiles for tens of seconds; training steps run the eager fast path).
+        weights: ``"disk"`` loads the shipped release weights (``dynamicglue-disk``,
+            docs/models.md) after building; the architecture arguments must be theirs
+            (``load_matcher("dynamicglue-disk")`` fills them in, :func:`release_preset`).
     """
 
     trainable = True
@@ -216,8 +226,11 @@ class DynamicGlue(Matcher):
                  filter_threshold: float = 0.1, edge_features: bool = True, use_time: bool = True,
                  pair_norm: bool = True, iterative: bool = False, epipolar_eps: float = 1e-8,
                  fallback_distance: float = 1e2, max_distance: float = 1e4,
-                 fast_path: str = "auto") -> None:
+                 fast_path: str = "auto", weights: str | None = None) -> None:
         super().__init__()
+        if weights is not None and weights not in SHIPPED:
+            raise ValueError(f"weights must be one of {sorted(SHIPPED)} (shipped DynamicGlue "
+                             f"weights) or None, got {weights!r}")
         if fast_path not in self.FAST_PATHS:
             raise ValueError(f"fast_path must be one of {self.FAST_PATHS}, got {fast_path!r}")
         check_heads(descriptor_dim, num_heads)
@@ -246,6 +259,14 @@ class DynamicGlue(Matcher):
             for _ in range(n_layers))
         self.norm = PairNorm() if pair_norm else None
         self.head = AssignmentHead(descriptor_dim)
+        self.weights = weights
+        if weights is not None:
+            from dg_plugin.api import check_state_dict
+            from safetensors.torch import load_file
+
+            state_dict = load_file(str(shipped_folder(weights) / "model.safetensors"))
+            check_state_dict(self, state_dict, SHIPPED[weights], shipped_conf(weights))
+            self.load_state_dict(state_dict, strict=True)
 
     # Inputs ---------------------------------------------------------------------------------
 
@@ -482,3 +503,40 @@ class DynamicGlue(Matcher):
     def loss(self, pred: dict[str, Any], data: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
         """:func:`dg_plugin.losses.nll_loss` of ``pred["log_assignment"]`` and ``gt_matches0/1``."""
         return batch_nll_loss(pred["log_assignment"], data)
+
+
+# Shipped weights --------------------------------------------------------------------------------
+
+def shipped_folder(weights: str) -> Path:
+    """The folder of shipped weights ``weights`` (``config.json`` + ``model.safetensors``).
+
+    Raises:
+        FileNotFoundError: the package was installed without them (names the folder).
+    """
+    if weights not in SHIPPED:
+        raise ValueError(f"weights must be one of {sorted(SHIPPED)}, got {weights!r}")
+    folder = Path(__file__).resolve().parents[1] / "pretrained" / SHIPPED[weights]
+    for name in ("config.json", "model.safetensors"):
+        if not (folder / name).is_file():
+            raise FileNotFoundError(f"the shipped DynamicGlue weights {SHIPPED[weights]!r} are "
+                                    f"missing ({folder / name}); reinstall dg_plugin from a "
+                                    f"full checkout")
+    return folder
+
+
+def shipped_conf(weights: str) -> dict[str, Any]:
+    """The constructor arguments stored with shipped weights ``weights``."""
+    config = json.loads((shipped_folder(weights) / "config.json").read_text())
+    return dict(config.get("matcher_conf") or {})
+
+
+def release_preset(weights: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(fixed, defaults)`` arguments of the zoo preset of shipped weights ``weights``: the
+    architecture (a contradicting argument is an error) and the stored inference settings
+    (arguments override them), ``weights`` included in ``fixed``."""
+    conf = shipped_conf(weights)
+    fixed = {key: conf[key] for key in ARCHITECTURE_FIELDS if key in conf}
+    defaults = {key: value for key, value in conf.items()
+                if key not in fixed and key != "weights"}
+    return {**fixed, "weights": weights}, defaults
+

@@ -1,0 +1,27 @@
+# @package _global_
+# Stage 2 of the release recipe of `dynamicglue-disk` (docs/models.md; tools/train_release.py):
+# from the homography stage's best weights, DynamicGlue learns the street scenes' epipolar and
+# time edge features and to refuse keypoints on moving objects (labels of datamodules/street.py).
+#   python train.py experiment=release_disk_street init_from=logs/release/disk/1_homography/checkpoints/<best>.ckpt
+defaults:
+  - override /data: street
+  - override /features: disk
+  - override /model: dynamicglue_cpu
+
+task_name: release
+tags: [release, disk, street]
+
+data:
+  num_train_sequences: 5           # the DISK street set of the zoo (experiment=zoo_street_disk)
+
+model:
+  optimizer:
+    lr: 3.0e-4                     # a third of stage 1's: fine-tuning
+
+trainer:
+  max_epochs: -1
+  max_steps: 800                   # ~23 epochs of 35 steps
+
+hydra:
+  run:
+    dir: ${paths.log_dir}/release/disk/2_street

@@ -1,0 +1,109 @@
+"""Train the release model ``dynamicglue-disk`` by its recipe (docs/models.md), resumably.
+
+::
+
+    python tools/train_release.py                 # both stages, then export
+    python tools/train_release.py trainer=gpu     # extra Hydra overrides go to every stage
+
+Stages (``conf/experiment/release_disk_*.yaml``), each in a fixed run folder under
+``logs/release/disk/``:
+
+1. ``release_disk_homography``: DISK keypoints of real photographs under random homographies;
+2. ``release_disk_street``: rendered street scenes with moving objects, initialised
+   (``init_from``) from stage 1's best checkpoint.
+
+An interrupted stage resumes from its ``last.ckpt`` (``ckpt_path``); a finished stage
+(``done.json``) is skipped. The best checkpoint of stage 2 is exported with
+:func:`dg_plugin.export.export_matcher` to ``--out`` (default: the shipped weights folder
+``dg_plugin/pretrained/dynamicglue-disk``, fp32). ``--stages`` picks stages.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGES = (("1_homography", "release_disk_homography"), ("2_street", "release_disk_street"))
+DEFAULT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-disk"
+
+
+def stage_dir(log_dir: Path, name: str) -> Path:
+    return log_dir / "release" / "disk" / name
+
+
+def best_checkpoint(run_dir: Path) -> Path:
+    """The stage's best checkpoint (``epoch_*.ckpt``; the newest when several), else last.ckpt."""
+    folder = run_dir / "checkpoints"
+    best = sorted(folder.glob("epoch_*.ckpt"), key=lambda p: p.stat().st_mtime)
+    if best:
+        return best[-1]
+    if (folder / "last.ckpt").is_file():
+        return folder / "last.ckpt"
+    raise FileNotFoundError(f"no checkpoint below {folder}; did the stage run?")
+
+
+def run_stage(name: str, experiment: str, log_dir: Path, overrides: Sequence[str],
+              init_from: Path | None) -> Path:
+    """Run (or resume, or skip) one stage; returns its best checkpoint."""
+    run_dir = stage_dir(log_dir, name)
+    done = run_dir / "done.json"
+    if done.is_file():
+        print(f"[release] stage {name}: done ({done}); skipped", flush=True)
+        return Path(json.loads(done.read_text())["best_checkpoint"])
+    command = [sys.executable, str(ROOT / "train.py"), f"experiment={experiment}",
+               f"paths.log_dir={log_dir}", *overrides]
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if last.is_file():
+        command.append(f"ckpt_path={last}")
+    elif init_from is not None:
+        command.append(f"init_from={init_from}")
+    print(f"[release] stage {name}: {' '.join(command)}", flush=True)
+    start = time.time()
+    subprocess.run(command, check=True, cwd=ROOT)
+    best = best_checkpoint(run_dir)
+    record = {"stage": name, "experiment": experiment, "best_checkpoint": str(best),
+              "overrides": list(overrides), "wall_s_last_run": round(time.time() - start, 1),
+              "init_from": None if init_from is None else str(init_from),
+              "resumed": last.is_file()}
+    tmp = done.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    tmp.replace(done)
+    return best
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides for every stage")
+    parser.add_argument("--log-dir", default=str(ROOT / "logs"), help="paths.log_dir")
+    parser.add_argument("--stages", nargs="*", default=[name for name, _ in STAGES],
+                        choices=[name for name, _ in STAGES])
+    parser.add_argument("--out", default=str(DEFAULT_OUT),
+                        help="exported folder of the final weights ('' = no export)")
+    args = parser.parse_args(argv)
+    log_dir = Path(args.log_dir).resolve()
+    best = None
+    for name, experiment in STAGES:
+        if name not in args.stages:
+            continue
+        init_from = best
+        if init_from is None and name != STAGES[0][0]:
+            previous = stage_dir(log_dir, STAGES[[n for n, _ in STAGES].index(name) - 1][0])
+            init_from = best_checkpoint(previous)
+        best = run_stage(name, experiment, log_dir, args.overrides, init_from)
+    if best is not None and args.out:
+        from dg_plugin.export import export_matcher
+
+        out = export_matcher(str(best), args.out)
+        print(f"[release] exported {best} -> {out}", flush=True)
+    return best
+
+
+if __name__ == "__main__":
+    main()
