@@ -2,7 +2,7 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed
 
-.PHONY: setup train test test-all bench clean
+.PHONY: setup train test test-all bench release clean
 
 setup: $(STAMP)
 
@@ -27,6 +27,11 @@ test-all: setup
 
 bench: setup
 	$(PY) bench/bench.py $(ARGS)
+
+# The shipped release model dynamicglue-disk (docs/models.md): both stages, resumable, then export
+# into dg_plugin/pretrained/dynamicglue-disk. ARGS="trainer=gpu" on a GPU.
+release: setup
+	$(PY) tools/train_release.py $(ARGS)
 
 clean:
 	rm -rf .venv logs .pytest_cache

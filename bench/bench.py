@@ -36,8 +36,9 @@ it. Upscaled to a longer side of 1280 px, DISK detects 4096 keypoints once (cach
 table gives the counts). Timed: the authors' LightGlue on DISK (``lightglue-disk``) in kornia
 (always) and ours (``load_matcher("lightglue-disk")``, when the zoo has it), each in its shipped
 adaptive mode (depth_confidence 0.95, width_confidence 0.99) and at full depth (both -1), with
-its ``stop`` layer and keypoints kept; and DynamicGlue ``fast`` at ``input_dim=128``, random
-weights unless ``--dynamicglue-weights``. A row whose first call takes more than
+its ``stop`` layer and keypoints kept; and DynamicGlue ``fast``: the shipped release model
+``dynamicglue-disk`` (128-d, 5 layer pairs, docs/models.md) unless ``--dynamicglue-weights``
+names other weights (``random``: the paper-size default architecture, random weights). A row whose first call takes more than
 ``--slow-call-s`` gets at most ``--slow-repeats`` timed calls. Ratios: LightGlue ms /
 DynamicGlue ms (kornia's LightGlue; > 1: DynamicGlue is faster).
 
@@ -740,16 +741,17 @@ def pretrained_project_lightglue(variant: str) -> torch.nn.Module | None:
 
 
 def build_dynamicglue(weights: str | None) -> tuple[torch.nn.Module, str]:
-    """DynamicGlue (default architecture, native fast path) at ``input_dim=128``: random weights,
-    or those of a checkpoint / exported folder / zoo name; and a label of the weights."""
-    if weights is None:
+    """DynamicGlue (native fast path) at ``input_dim=128``: ``"random"`` / None = the default
+    (paper-size) architecture with random weights, else those of a checkpoint / exported folder /
+    zoo name (default ``dynamicglue-disk``); and a label of the weights."""
+    if weights in (None, "random"):
         from dg_plugin.models.dynamicglue import DynamicGlue
 
         torch.manual_seed(0)
         return DynamicGlue(fast_path="fast", input_dim=DISK_DIM).eval(), "random"
     from dg_plugin import load_matcher
 
-    matcher = load_matcher(weights).matcher
+    matcher = load_matcher(weights, fast_path="fast").matcher
     if getattr(matcher, "input_dim", None) != DISK_DIM:
         raise ValueError(f"--dynamicglue-weights {weights}: the matcher takes descriptors of dim "
                          f"{getattr(matcher, 'input_dim', None)}, DISK's are {DISK_DIM}")
@@ -988,15 +990,16 @@ def real_inputs_note(features: dict[str, np.ndarray], args: argparse.Namespace) 
     """What the real section measured: photographs, detector, weights, repeats."""
     pairs = "; ".join(f"{pair}: {features[f'name_{pair}0']} -> {features[f'name_{pair}1']}"
                       for pair in REAL_PAIRS)
-    weights = args.dynamicglue_weights or "random (its cost does not depend on them)"
+    weights = ("random (its cost does not depend on them)"
+               if args.dynamicglue_weights in (None, "random") else args.dynamicglue_weights)
     return (f"Photographs: {features['image_set']} set ({pairs}), upscaled to a longer side of "
             f"{REAL_LONGER_SIDE} px; DISK ({features['extractor']}, the authors' weights, "
             f"window 5, score > 0) detected up to {REAL_MAX_KEYPOINTS} keypoints once, the N "
             f"strongest per image are kept (a view with fewer keeps all: see 'keypoints'). "
             f"LightGlue: the authors' DISK weights (lightglue-disk), kornia's implementation for "
             f"the ratio columns, adaptive = the shipped depth_confidence 0.95 / width_confidence "
-            f"0.99, full = both -1. DynamicGlue: default architecture, native fast path, "
-            f"input_dim 128, weights {weights}. Median of {args.repeats} interleaved repeats "
+            f"0.99, full = both -1. DynamicGlue: native fast path, input_dim 128, weights "
+            f"{weights}. Median of {args.repeats} interleaved repeats "
             f"after {args.warmup} warm-up(s); rows whose first call took more than "
             f"{args.slow_call_s:g} s: at most {args.slow_repeats} (see 'repeats'). "
             f"'x adaptive' / 'x full' = LightGlue ms / DynamicGlue ms (> 1: DynamicGlue is "
@@ -1186,9 +1189,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                              "vtest.avi frames 0.2 s apart, graf1 -> graf3), skimage (its "
                              "bundled motorcycle stereo pair, astronaut and a homography warp), "
                              "auto: opencv when installed")
-    parser.add_argument("--dynamicglue-weights", default=None,
+    parser.add_argument("--dynamicglue-weights", default="dynamicglue-disk",
                         help="--inputs real: DynamicGlue checkpoint, exported folder or zoo "
-                             "name to load (input_dim 128); default random weights")
+                             "name to load (input_dim 128); default the shipped release model; "
+                             "'random': the paper-size architecture with random weights")
     parser.add_argument("--slow-call-s", type=float, default=3.0,
                         help="--inputs real: a row whose first call takes longer gets at most "
                              "--slow-repeats timed calls")

@@ -46,7 +46,8 @@ PAIRS_FILE = "test_pairs.csv"
 # models (as shipped, then fine-tuned here), the learned baselines trained here, DynamicGlue,
 # then its ablations; names not listed follow, in job order.
 MODEL_ORDER = ("mnn", "mnn_ratio", "lightglue_pretrained", "lighterglue_pretrained",
-               "lightglue_finetune", "superglue", "lightglue", "dynamicglue", "dynamicglue_cpu",
+               "lightglue_finetune", "superglue", "lightglue", "dynamicglue_disk", "dynamicglue",
+               "dynamicglue_cpu",
                "dynamicglue_no_edge_features", "dynamicglue_no_time", "dynamicglue_no_pair_norm",
                "dynamicglue_iterative")
 

@@ -56,9 +56,14 @@ def pretrained_descriptor_overrides(name: str) -> list[str] | None:
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         model = compose(config_name="train", overrides=[f"model={name}"]).model
     GlobalHydra.instance().clear()
-    weights = OmegaConf.select(model, "matcher_conf.weights")
+    from dg_plugin.registry import resolve_matcher
+
+    matcher, preset = resolve_matcher(str(model.matcher))  # a zoo preset (dynamicglue-disk)
+    weights = OmegaConf.select(model, "matcher_conf.weights") or preset.get("weights")
     if weights is None:
         return None
+    if matcher == "dynamicglue":
+        return [f"data.descriptor_dim={preset['input_dim']}"]
     return [f"data.descriptor_dim={PRETRAINED[weights].input_dim}"]
 
 

@@ -89,3 +89,20 @@ def test_missing_shipped_files_raise_naming_them(monkeypatch, tmp_path):
     monkeypatch.setattr(dg_module, "__file__", str(tmp_path / "models" / "dynamicglue.py"))
     with pytest.raises(FileNotFoundError, match="dynamicglue-disk.*config.json"):
         dg_module.shipped_folder("disk")
+
+
+def test_readme_example_matches_two_images():
+    # The README's "Release model" example, run as written: two real photographs, DISK, the
+    # shipped model; its matches must follow the rectified stereo geometry.
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    section = readme.split("<!-- release-example -->", 2)
+    assert len(section) == 3, "README lost its <!-- release-example --> markers"
+    code = section[1].split("```python", 1)[1].split("```", 1)[0]
+    namespace: dict = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    out, feats0, feats1 = namespace["out"], namespace["feats0"], namespace["feats1"]
+    matches = out["matches"].numpy()
+    assert len(matches) > 50
+    kp0 = feats0["keypoints"].numpy()[matches[:, 0]]
+    kp1 = feats1["keypoints"].numpy()[matches[:, 1]]
+    assert (np.abs(kp0[:, 1] - kp1[:, 1]) < 2.0).mean() > 0.9

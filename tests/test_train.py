@@ -90,3 +90,33 @@ def test_short_training_rejects_moving_keypoints_better_than_mnn(compose_cfg, tm
     assert dg["test/m_mov"] < mnn["test/m_mov"]
     # ... while still matching the static scene, not by refusing to match at all.
     assert dg["test/matching_score"] > 0.2 and dg["test/precision"] > 0.7
+
+
+def test_init_from_copies_weights_and_starts_a_new_run(compose_cfg, tmp_path):
+    import hydra
+    import torch
+
+    from dg_plugin.api import ArchitectureMismatchError
+    from train import init_weights
+
+    overrides = ["model=dynamicglue"] + SMALL_DG + SMALL_DATA + ["test=false"]
+    train(compose_cfg(overrides + ["trainer.max_epochs=1"]))
+    source = tmp_path / "checkpoints" / "last.ckpt"
+    trained = torch.load(source, weights_only=True)["state_dict"]
+    cfg = compose_cfg(overrides)
+    module = hydra.utils.instantiate(cfg.model, _convert_="all")
+    init_weights(module, str(source))
+    for key, value in module.state_dict().items():
+        assert torch.equal(value, trained[key]), key
+    # through train(): the weights are copied, the step count and optimizer start afresh
+    copy = tmp_path / "source.ckpt"
+    source.rename(copy)
+    train(compose_cfg(overrides + ["trainer.max_epochs=1", f"init_from={copy}"]))
+    resumed = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)
+    assert resumed["global_step"] == 4  # one epoch of 16 pairs / batch 4, not 8
+    # another architecture is refused, naming the shapes
+    tiny = Path(__file__).parent / "fixtures" / "tiny_dynamicglue"  # 16-d, input_dim 32
+    with pytest.raises(ArchitectureMismatchError, match="shape"):
+        init_weights(module, str(tiny))
+    with pytest.raises(FileNotFoundError, match="init_from"):
+        init_weights(module, str(tmp_path / "missing.ckpt"))

@@ -2,7 +2,7 @@
 
 ::
 
-    python tools/draw_release_pictures.py [--out docs/images]
+    python tools/draw_release_pictures.py [--out docs/img]
 
 - ``release_street.png``: the street test pair (``data=street``, DISK 512 keypoints) with the most
   keypoints on moving objects; truly moving instances outlined in magenta; a match line is
@@ -125,7 +125,7 @@ def photo_picture() -> np.ndarray:
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default=str(ROOT / "docs" / "images"))
+    parser.add_argument("--out", default=str(ROOT / "docs" / "img"))
     parser.add_argument("--only", choices=("street", "photo"), default=None)
     args = parser.parse_args(argv)
     out = Path(args.out)

@@ -1,0 +1,145 @@
+"""The release gates of ``dynamicglue-disk`` (docs/models.md) in one table.
+
+::
+
+    python tools/release_gates.py                       # run the three comparisons, then tabulate
+    python tools/release_gates.py --no-run              # tabulate existing results
+    python tools/release_gates.py --candidate dynamicglue_cpu \
+        --candidate-arg ckpts.dynamicglue_cpu=logs/release/disk/1_homography   # another model
+
+Each comparison is one Hydra multirun of MNN, the authors' LightGlue (``lightglue_pretrained``,
+adaptive as shipped) and the candidate, on DISK (512 keypoints per image), in fixed sweep
+folders under ``--out`` (default ``logs/release/disk/gates``):
+
+- ``street/``: ``eval.py data=street`` (the street test split, 112 pairs);
+- ``homography/``: ``eval.py data=homography`` (60 pairs of 3 photographs never trained on);
+- ``vo/``: ``vo.py data=street`` (the graded VO sequences low / medium / high).
+
+The gates (fixed by the release issue, never redefined here):
+
+- street: M_mov and K_mov at most 25% of LightGlue's, AUC@20 within 3 points, P at least its;
+- homography: correct matches (matches x P) at least 80% of LightGlue's, P at least its;
+- VO: ATE (4-DoF RMSE) at most LightGlue's on medium and high, below MNN's on all three.
+
+Writes ``gates.md`` and ``gates.json`` into ``--out`` and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+ROOT = Path(__file__).resolve().parents[1]
+BASELINE = "lightglue_pretrained"
+SEQUENCES = ("street_low", "street_medium", "street_high")
+
+
+def run(command: list[str]) -> None:
+    print("[gates]", " ".join(command), flush=True)
+    subprocess.run(command, check=True, cwd=ROOT)
+
+
+def run_comparisons(out: Path, candidate: str, extra: Sequence[str]) -> None:
+    models = f"mnn,{BASELINE},{candidate}"
+    for data in ("street", "homography"):
+        run([sys.executable, "eval.py", "-m", f"model={models}", f"data={data}", "features=disk",
+             f"hydra.sweep.dir={out / data}", *extra])
+    run([sys.executable, "vo.py", "-m", f"model={models}", "data=street", "features=disk",
+         f"hydra.sweep.dir={out / 'vo'}", *extra])
+
+
+def read_comparison(path: Path) -> dict[str, dict[str, float]]:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: run without --no-run first")
+    rows = {}
+    with path.open() as handle:
+        for row in csv.DictReader(handle):
+            rows[row["model"]] = {k: float(v) for k, v in row.items()
+                                  if k not in ("model", "overrides", "run_dir", "job") and v}
+    return rows
+
+
+def read_vo(folder: Path) -> dict[str, dict[str, float]]:
+    out: dict[str, dict[str, float]] = {}
+    for path in sorted(folder.glob("*/vo_metrics.json")):
+        metrics = json.loads(path.read_text())
+        out[metrics["model"]] = {name: float(seq["ate_4dof"]["rmse"])
+                                 for name, seq in metrics["sequences"].items()}
+    if not out:
+        raise FileNotFoundError(f"no */vo_metrics.json below {folder}: run without --no-run")
+    return out
+
+
+def gate_rows(street: dict, homography: dict, vo: dict, candidate: str) -> list[dict[str, Any]]:
+    s_c, s_l = street[candidate], street[BASELINE]
+    h_c, h_l = homography[candidate], homography[BASELINE]
+    rows: list[dict[str, Any]] = []
+
+    def add(name: str, value: float, reference: float, rule: str, passed: bool) -> None:
+        rows.append({"gate": name, "candidate": value, BASELINE: reference, "rule": rule,
+                     "passed": bool(passed)})
+
+    for key in ("M_mov", "K_mov"):
+        add(f"street {key} (%)", s_c[key], s_l[key], f"<= 25% of LightGlue's "
+            f"({0.25 * s_l[key]:.2f})", s_c[key] <= 0.25 * s_l[key])
+    add("street AUC@20", s_c["AUC@20"], s_l["AUC@20"], f">= LightGlue - 3 ({s_l['AUC@20'] - 3:.2f})",
+        s_c["AUC@20"] >= s_l["AUC@20"] - 3.0)
+    add("street P (%)", s_c["P"], s_l["P"], ">= LightGlue's", s_c["P"] >= s_l["P"])
+    correct_c = h_c["matches"] * h_c["P"] / 100.0
+    correct_l = h_l["matches"] * h_l["P"] / 100.0
+    add("homography correct matches", correct_c, correct_l,
+        f">= 80% of LightGlue's ({0.8 * correct_l:.0f})", correct_c >= 0.8 * correct_l)
+    add("homography P (%)", h_c["P"], h_l["P"], ">= LightGlue's", h_c["P"] >= h_l["P"])
+    for sequence in SEQUENCES:
+        ate_c, ate_l, ate_m = vo[candidate][sequence], vo[BASELINE][sequence], vo["mnn"][sequence]
+        if sequence != "street_low":
+            add(f"VO ATE {sequence} (m)", ate_c, ate_l, "<= LightGlue's", ate_c <= ate_l)
+        rows.append({"gate": f"VO ATE {sequence} (m) vs MNN", "candidate": ate_c,
+                     BASELINE: ate_l, "rule": f"< MNN's ({ate_m:.3f})", "passed": ate_c < ate_m})
+    return rows
+
+
+def markdown(rows: list[dict[str, Any]], candidate: str) -> str:
+    lines = [f"| gate | {candidate} | LightGlue (authors', adaptive) | rule | passed |",
+             "|---|---|---|---|---|"]
+    for row in rows:
+        lines.append(f"| {row['gate']} | {row['candidate']:.2f} | {row[BASELINE]:.2f} | "
+                     f"{row['rule']} | {'yes' if row['passed'] else '**no**'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default=str(ROOT / "logs" / "release" / "disk" / "gates"))
+    parser.add_argument("--candidate", default="dynamicglue_disk", help="model= choice gated")
+    parser.add_argument("--candidate-arg", action="append", default=[],
+                        help="extra Hydra override of every run (repeatable)")
+    parser.add_argument("--no-run", action="store_true", help="only tabulate existing results")
+    args = parser.parse_args(argv)
+    out = Path(args.out).resolve()
+    if not args.no_run:
+        run_comparisons(out, args.candidate, args.candidate_arg)
+    street = read_comparison(out / "street" / "comparison.csv")
+    homography = read_comparison(out / "homography" / "comparison.csv")
+    vo = read_vo(out / "vo")
+    for name, table in (("street", street), ("homography", homography), ("vo", vo)):
+        for model in ("mnn", BASELINE, args.candidate):
+            if model not in table:
+                raise ValueError(f"{name}: no result of model={model} below {out / name}")
+    rows = gate_rows(street, homography, vo, args.candidate)
+    text = markdown(rows, args.candidate)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "gates.md").write_text(text)
+    (out / "gates.json").write_text(json.dumps(rows, indent=1))
+    print(text)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
