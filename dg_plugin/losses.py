@@ -15,7 +15,8 @@ def _check_labels(labels: Tensor, size: int, name: str) -> None:
 
 
 def nll_loss(log_assignment: list[Tensor], gt_matches0: Tensor, gt_matches1: Tensor, ptr0: Tensor,
-             ptr1: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+             ptr1: Tensor, moving0: Tensor | None = None, moving1: Tensor | None = None,
+             moving_weight: float = 1.0) -> tuple[Tensor, dict[str, Tensor]]:
     """Negative log-likelihood of the ground-truth assignment, ``-(L_M + L_N^A + L_N^B)``.
 
     Per pair: ``L_M`` is the mean of ``log P_ij`` over the ground-truth matches
@@ -32,6 +33,12 @@ def nll_loss(log_assignment: list[Tensor], gt_matches0: Tensor, gt_matches1: Ten
         gt_matches0: ``(N_total,)`` local index into image 1, -1 non-matchable, -2 unlabelled.
         gt_matches1: ``(M_total,)`` local index into image 0, same codes.
         ptr0: ``(B+1,)`` offsets of image 0; ``ptr1`` of image 1.
+        moving0, moving1: ``(N_total,)`` / ``(M_total,)`` bool, keypoints labelled as on a
+            moving object (a street pair's ``moving0/1``); None: none.
+        moving_weight: weight of a non-matchable moving keypoint in ``L_N^A`` / ``L_N^B``
+            (the others weigh 1; the term is then the weighted mean). 1 = the plain loss.
+            Moving keypoints are a few percent of the non-matchable ones, so without it their
+            refusal is a small share of the loss.
 
     Returns:
         The scalar loss and the batch means of its terms, as positive NLLs, for logging:
@@ -40,6 +47,13 @@ def nll_loss(log_assignment: list[Tensor], gt_matches0: Tensor, gt_matches1: Ten
     if len(log_assignment) != ptr0.numel() - 1:
         raise ValueError(f"log_assignment has {len(log_assignment)} pairs but ptr0 has "
                          f"{ptr0.numel() - 1}")
+    if not moving_weight > 0:
+        raise ValueError(f"moving_weight must be > 0, got {moving_weight}")
+    for name, flags, labels in (("moving0", moving0, gt_matches0), ("moving1", moving1,
+                                                                       gt_matches1)):
+        if flags is not None and flags.shape != labels.shape:
+            raise ValueError(f"{name} has shape {tuple(flags.shape)} but its labels "
+                             f"{tuple(labels.shape)}")
     zero = sum(scores.sum() * 0.0 for scores in log_assignment)
     match_terms, unmatchable0_terms, unmatchable1_terms = [], [], []
     for scores, pair0, pair1 in zip(log_assignment, pair_slices(ptr0), pair_slices(ptr1)):
@@ -58,12 +72,18 @@ def nll_loss(log_assignment: list[Tensor], gt_matches0: Tensor, gt_matches1: Ten
             match_terms.append(-scores[rows, labels0[rows]].mean())
         else:
             match_terms.append(zero)
-        unmatchable0 = labels0 == -1
-        unmatchable0_terms.append(-scores[:-1, -1][unmatchable0].mean() / 2
-                                  if unmatchable0.any() else zero)
-        unmatchable1 = labels1 == -1
-        unmatchable1_terms.append(-scores[-1, :-1][unmatchable1].mean() / 2
-                                  if unmatchable1.any() else zero)
+        for labels, flags, part, values, terms in (
+                (labels0, moving0, pair0, scores[:-1, -1], unmatchable0_terms),
+                (labels1, moving1, pair1, scores[-1, :-1], unmatchable1_terms)):
+            unmatchable = labels == -1
+            if not unmatchable.any():
+                terms.append(zero)
+                continue
+            if flags is None or moving_weight == 1.0:
+                terms.append(-values[unmatchable].mean() / 2)
+                continue
+            weights = 1.0 + (moving_weight - 1.0) * flags[part][unmatchable].to(values.dtype)
+            terms.append(-(weights * values[unmatchable]).sum() / weights.sum() / 2)
     if not match_terms:
         terms = {"loss/match": zero, "loss/unmatchable0": zero, "loss/unmatchable1": zero}
         return zero, {"loss/total": zero.detach(), **{k: v.detach() for k, v in terms.items()}}
@@ -104,14 +124,17 @@ def deep_supervision_nll_loss(layer_log_assignments: list[list[Tensor]], gt_matc
     return mean, out
 
 
-def batch_nll_loss(log_assignment: list[Tensor], data: dict) -> tuple[Tensor, dict[str, Tensor]]:
-    """:func:`nll_loss` with the labels and offsets of a batch (or single pair) ``data``."""
+def batch_nll_loss(log_assignment: list[Tensor], data: dict, moving_weight: float = 1.0
+                   ) -> tuple[Tensor, dict[str, Tensor]]:
+    """:func:`nll_loss` with the labels, offsets and (when ``moving_weight != 1``) the moving
+    labels ``moving0/1`` of a batch (or single pair) ``data``."""
     data = ensure_batched(data)
     for key in ("gt_matches0", "gt_matches1"):
         if key not in data:
             raise ValueError(f"{key} is needed for the loss but missing from the batch")
+    moving = [data.get(f"moving{side}") if moving_weight != 1.0 else None for side in "01"]
     return nll_loss(log_assignment, data["gt_matches0"], data["gt_matches1"], data["ptr0"],
-                    data["ptr1"])
+                    data["ptr1"], moving[0], moving[1], moving_weight)
 
 
 def token_confidence_loss(confidences: list[Tensor], agreements: list[Tensor]) -> Tensor:

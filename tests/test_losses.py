@@ -90,3 +90,29 @@ def test_token_confidence_loss_is_the_bce_and_rejects_mismatched_targets():
     assert float(token_confidence_loss([torch.zeros(0)], [torch.zeros(0, dtype=bool)])) == 0.0
     with pytest.raises(ValueError, match="targets of shape"):
         token_confidence_loss([torch.tensor([0.5, 0.5])], [torch.tensor([True])])
+
+
+def test_moving_weight_reweights_the_unmatchable_terms_by_hand():
+    from dg_plugin.losses import nll_loss
+
+    # one pair, 3 x 2 keypoints; image 0: keypoint 0 matched to 0, 1 and 2 non-matchable
+    scores = torch.full((4, 3), -5.0)
+    scores[0, 0] = -0.5                       # log P of the match
+    scores[1, -1], scores[2, -1] = -2.0, -4.0  # log(1 - sigma) of the non-matchable ones
+    scores[-1, 1] = -1.0                      # image 1's keypoint 1 is non-matchable
+    gt0, gt1 = torch.tensor([0, -1, -1]), torch.tensor([0, -1])
+    ptr0, ptr1 = torch.tensor([0, 3]), torch.tensor([0, 2])
+    moving0, moving1 = torch.tensor([False, False, True]), torch.tensor([False, True])
+    plain, _ = nll_loss([scores], gt0, gt1, ptr0, ptr1)
+    assert plain.item() == pytest.approx(0.5 + (2 + 4) / 2 / 2 + 1 / 2)
+    same, _ = nll_loss([scores], gt0, gt1, ptr0, ptr1, moving0, moving1, moving_weight=1.0)
+    assert same.item() == pytest.approx(plain.item())
+    weighted, terms = nll_loss([scores], gt0, gt1, ptr0, ptr1, moving0, moving1,
+                               moving_weight=3.0)
+    # image 0: (1 * 2 + 3 * 4) / (1 + 3) / 2; image 1: its only one is moving -> 1 / 2
+    assert terms["loss/unmatchable0"].item() == pytest.approx(14 / 4 / 2)
+    assert weighted.item() == pytest.approx(0.5 + 14 / 4 / 2 + 1 / 2)
+    with pytest.raises(ValueError, match="moving_weight"):
+        nll_loss([scores], gt0, gt1, ptr0, ptr1, moving0, moving1, moving_weight=0.0)
+    with pytest.raises(ValueError, match="moving0 has shape"):
+        nll_loss([scores], gt0, gt1, ptr0, ptr1, moving0[:2], moving1, moving_weight=2.0)

@@ -15,12 +15,16 @@ data:
   num_train_sequences: 5           # the DISK street set of the zoo (experiment=zoo_street_disk)
 
 model:
+  matcher_conf:
+    moving_loss_weight: 10.0       # moving keypoints weigh 10x in the unmatchable NLL terms: with
+                                   # the plain loss (1.0) K_mov stayed at LightGlue's ~40% on val
   optimizer:
-    lr: 3.0e-4                     # a third of stage 1's: fine-tuning
+    lr: 5.0e-4                     # half of stage 1's
 
 trainer:
   max_epochs: -1
   max_steps: 800                   # ~23 epochs of 35 steps
+  check_val_every_n_epoch: 2
 
 hydra:
   run:

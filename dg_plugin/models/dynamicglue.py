@@ -213,6 +213,8 @@ class DynamicGlue(Matcher):
             incoming edges of a type, PyG otherwise. ``"compiled"``: ``"auto"`` with the
             inference layers run through ``torch.compile`` (needs a C++ compiler on CPU; the
             first call compiles for tens of seconds; training steps run the eager fast path).
+        moving_loss_weight: training only: weight of the non-matchable keypoints labelled as
+            moving in the NLL's unmatchable terms (:func:`dg_plugin.losses.nll_loss`).
         weights: ``"disk"`` loads the shipped release weights (``dynamicglue-disk``,
             docs/models.md) after building; the architecture arguments must be theirs
             (``load_matcher("dynamicglue-disk")`` fills them in, :func:`release_preset`).
@@ -226,7 +228,8 @@ class DynamicGlue(Matcher):
                  filter_threshold: float = 0.1, edge_features: bool = True, use_time: bool = True,
                  pair_norm: bool = True, iterative: bool = False, epipolar_eps: float = 1e-8,
                  fallback_distance: float = 1e2, max_distance: float = 1e4,
-                 fast_path: str = "auto", weights: str | None = None) -> None:
+                 fast_path: str = "auto", weights: str | None = None,
+                 moving_loss_weight: float = 1.0) -> None:
         super().__init__()
         if weights is not None and weights not in SHIPPED:
             raise ValueError(f"weights must be one of {sorted(SHIPPED)} (shipped DynamicGlue "
@@ -260,6 +263,9 @@ class DynamicGlue(Matcher):
         self.norm = PairNorm() if pair_norm else None
         self.head = AssignmentHead(descriptor_dim)
         self.weights = weights
+        if not moving_loss_weight > 0:
+            raise ValueError(f"moving_loss_weight must be > 0, got {moving_loss_weight}")
+        self.moving_loss_weight = float(moving_loss_weight)
         if weights is not None:
             from dg_plugin.api import check_state_dict
             from safetensors.torch import load_file
@@ -502,7 +508,7 @@ class DynamicGlue(Matcher):
 
     def loss(self, pred: dict[str, Any], data: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
         """:func:`dg_plugin.losses.nll_loss` of ``pred["log_assignment"]`` and ``gt_matches0/1``."""
-        return batch_nll_loss(pred["log_assignment"], data)
+        return batch_nll_loss(pred["log_assignment"], data, self.moving_loss_weight)
 
 
 # Shipped weights --------------------------------------------------------------------------------
