@@ -59,7 +59,8 @@ def run_stage(name: str, experiment: str, log_dir: Path, overrides: Sequence[str
     command = [sys.executable, str(ROOT / "train.py"), f"experiment={experiment}",
                f"paths.log_dir={log_dir}", *overrides]
     last = run_dir / "checkpoints" / "last.ckpt"
-    if last.is_file():
+    resumed = last.is_file()
+    if resumed:
         command.append(f"ckpt_path={last}")
     elif init_from is not None:
         command.append(f"init_from={init_from}")
@@ -70,7 +71,7 @@ def run_stage(name: str, experiment: str, log_dir: Path, overrides: Sequence[str
     record = {"stage": name, "experiment": experiment, "best_checkpoint": str(best),
               "overrides": list(overrides), "wall_s_last_run": round(time.time() - start, 1),
               "init_from": None if init_from is None else str(init_from),
-              "resumed": last.is_file()}
+              "resumed": resumed}
     tmp = done.with_suffix(".tmp")
     tmp.write_text(json.dumps(record, indent=1))
     tmp.replace(done)
