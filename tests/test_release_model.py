@@ -22,7 +22,8 @@ def fixed_pair():
     inputs = {f"image{s}": {
         "keypoints": torch.from_numpy(data[f"keypoints{s}"]),
         "descriptors": torch.from_numpy(data[f"descriptors{s}"].astype(np.float32)),
-        "image_size": torch.from_numpy(data[f"image_size{s}"])} for s in "01"}
+        "image_size": torch.from_numpy(data[f"image_size{s}"]), "timestamp": 0.0}
+        for s in "01"}
     return data, inputs
 
 

@@ -58,7 +58,9 @@ def street_picture() -> np.ndarray:
     from dg_plugin import load_matcher
     from dg_plugin.batching import collate_pairs
 
-    cfg = compose(["data=street", "features=disk", f"paths.root_dir={ROOT}"])
+    # the release recipe's street config (its features are cached after training)
+    cfg = compose(["data=street", "features=disk", "data.num_train_sequences=5",
+                   f"paths.root_dir={ROOT}"])
     datamodule = hydra.utils.instantiate(cfg.data, _convert_="all")
     datamodule.prepare_data()
     datamodule.setup("test")
@@ -107,7 +109,8 @@ def photo_picture() -> np.ndarray:
     for label, matcher_name in MATCHERS:
         matcher = load_matcher(matcher_name)
         with torch.inference_mode():
-            out = matcher({f"image{s}": {**feats[i], "image_size": images[i].shape[1::-1]}
+            out = matcher({f"image{s}": {**feats[i], "image_size": images[i].shape[1::-1],
+                                         "timestamp": 0.0}  # two views, no motion to time
                            for i, s in enumerate("01")})
         matches0 = out["matches0"].numpy()
         index0 = np.nonzero(matches0 >= 0)[0]

@@ -46,7 +46,8 @@ def match(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         out = matcher({f"image{s}": {
             "keypoints": torch.from_numpy(data[f"keypoints{s}"]),
             "descriptors": torch.from_numpy(data[f"descriptors{s}"].astype(np.float32)),
-            "image_size": torch.from_numpy(data[f"image_size{s}"])} for s in "01"})
+            "image_size": torch.from_numpy(data[f"image_size{s}"]),
+            "timestamp": 0.0} for s in "01"})  # a stereo pair: t0 = t1
     return {"matches0": out["matches0"].numpy(), "matching_scores0": out["matching_scores0"].numpy()}
 
 

@@ -18,7 +18,8 @@ folders under ``--out`` (default ``logs/release/disk/gates``):
 The gates (fixed by the release issue, never redefined here):
 
 - street: M_mov and K_mov at most 25% of LightGlue's, AUC@20 within 3 points, P at least its;
-- homography: correct matches (matches x P) at least 80% of LightGlue's, P at least its;
+- homography: correct matches (``test/num_correct``, within 3 px of the true homography) at
+  least 80% of LightGlue's, P (the mean over pairs) at least its;
 - VO: ATE (4-DoF RMSE) at most LightGlue's on medium and high, below MNN's on all three.
 
 Writes ``gates.md`` and ``gates.json`` into ``--out`` and prints the table.
@@ -59,8 +60,14 @@ def read_comparison(path: Path) -> dict[str, dict[str, float]]:
     rows = {}
     with path.open() as handle:
         for row in csv.DictReader(handle):
-            rows[row["model"]] = {k: float(v) for k, v in row.items()
-                                  if k not in ("model", "overrides", "run_dir", "job") and v}
+            values = {k: float(v) for k, v in row.items()
+                      if k not in ("model", "overrides", "run_dir", "job") and v}
+            metrics = ROOT / row["run_dir"] / "metrics.json"
+            if not metrics.is_file():
+                metrics = Path(row["run_dir"]) / "metrics.json"
+            # P is the mean over pairs; the correct matches are the total count
+            values["correct"] = float(json.loads(metrics.read_text())["test/num_correct"])
+            rows[row["model"]] = values
     return rows
 
 
@@ -86,14 +93,14 @@ def gate_rows(street: dict, homography: dict, vo: dict, candidate: str) -> list[
 
     for key in ("M_mov", "K_mov"):
         add(f"street {key} (%)", s_c[key], s_l[key], f"<= 25% of LightGlue's "
-            f"({0.25 * s_l[key]:.2f})", s_c[key] <= 0.25 * s_l[key])
+            f"({0.25 * s_l[key]:.2f}); {100 * s_c[key] / s_l[key]:.0f}% of it", s_c[key] <= 0.25 * s_l[key])
     add("street AUC@20", s_c["AUC@20"], s_l["AUC@20"], f">= LightGlue - 3 ({s_l['AUC@20'] - 3:.2f})",
         s_c["AUC@20"] >= s_l["AUC@20"] - 3.0)
     add("street P (%)", s_c["P"], s_l["P"], ">= LightGlue's", s_c["P"] >= s_l["P"])
-    correct_c = h_c["matches"] * h_c["P"] / 100.0
-    correct_l = h_l["matches"] * h_l["P"] / 100.0
+    correct_c, correct_l = h_c["correct"], h_l["correct"]
     add("homography correct matches", correct_c, correct_l,
-        f">= 80% of LightGlue's ({0.8 * correct_l:.0f})", correct_c >= 0.8 * correct_l)
+        f">= 80% of LightGlue's ({0.8 * correct_l:.0f}); "
+        f"{100 * correct_c / correct_l:.0f}% of it", correct_c >= 0.8 * correct_l)
     add("homography P (%)", h_c["P"], h_l["P"], ">= LightGlue's", h_c["P"] >= h_l["P"])
     for sequence in SEQUENCES:
         ate_c, ate_l, ate_m = vo[candidate][sequence], vo[BASELINE][sequence], vo["mnn"][sequence]
@@ -108,7 +115,9 @@ def markdown(rows: list[dict[str, Any]], candidate: str) -> str:
     lines = [f"| gate | {candidate} | LightGlue (authors', adaptive) | rule | passed |",
              "|---|---|---|---|---|"]
     for row in rows:
-        lines.append(f"| {row['gate']} | {row['candidate']:.2f} | {row[BASELINE]:.2f} | "
+        digits = 3 if row["gate"].startswith("VO") else 0 if "correct" in row["gate"] else 2
+        lines.append(f"| {row['gate']} | {row['candidate']:.{digits}f} | "
+                     f"{row[BASELINE]:.{digits}f} | "
                      f"{row['rule']} | {'yes' if row['passed'] else '**no**'} |")
     return "\n".join(lines) + "\n"
 
