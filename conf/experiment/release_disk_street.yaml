@@ -16,8 +16,8 @@ data:
 
 model:
   matcher_conf:
-    moving_loss_weight: 10.0       # moving keypoints weigh 10x in the unmatchable NLL terms: with
-                                   # the plain loss (1.0) K_mov stayed at LightGlue's ~40% on val
+    moving_loss_weight: 10.0       # moving keypoints weigh 10x in the unmatchable NLL terms; val
+                                   # K_mov stayed near 40% with 1.0 (250 steps) and 10.0 alike (docs/models.md)
   optimizer:
     lr: 5.0e-4                     # half of stage 1's
 
