@@ -65,15 +65,14 @@ def street_picture() -> np.ndarray:
     datamodule.prepare_data()
     datamodule.setup("test")
     dataset = datamodule.data_test
-    counts = [int(dataset[i]["moving_gt0"].sum()) if "moving_gt0" in dataset[i]
-              else int(dataset[i]["moving0"].sum()) for i in range(len(dataset))]
+    counts = [int(dataset[i]["moving_gt0"].sum()) for i in range(len(dataset))]  # one read each
     batch = collate_pairs([dataset[int(np.argmax(counts))]])
     rows = []
     for label, name in MATCHERS:
         matcher = load_matcher(name)
         with torch.inference_mode():
             pred = matcher.matcher(batch)
-        moving = batch.get("moving_gt0", batch["moving0"]).bool()
+        moving = batch["moving_gt0"].bool()
         matched = pred["matches0"] >= 0
         rows.append(caption(pair_picture(pred, batch, 0),
                             f"{label}: {int(matched.sum())} matches, "

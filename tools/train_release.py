@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # eval.py's checkpoint rule, dg_plugin from a checkout
 STAGES = (("1_homography", "release_disk_homography"), ("2_street", "release_disk_street"))
 DEFAULT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-disk"
 
@@ -38,14 +39,13 @@ def stage_dir(log_dir: Path, name: str) -> Path:
 
 
 def best_checkpoint(run_dir: Path) -> Path:
-    """The stage's best checkpoint (``epoch_*.ckpt``; the newest when several), else last.ckpt."""
-    folder = run_dir / "checkpoints"
-    best = sorted(folder.glob("epoch_*.ckpt"), key=lambda p: p.stat().st_mtime)
-    if best:
-        return best[-1]
-    if (folder / "last.ckpt").is_file():
-        return folder / "last.ckpt"
-    raise FileNotFoundError(f"no checkpoint below {folder}; did the stage run?")
+    """The stage's best checkpoint (eval.py's rule: the newest ``epoch_*.ckpt``, else last.ckpt)."""
+    from eval import _best_checkpoint
+
+    best = _best_checkpoint(run_dir)
+    if best is None:
+        raise FileNotFoundError(f"no checkpoint below {run_dir / 'checkpoints'}; did the stage run?")
+    return best
 
 
 def run_stage(name: str, experiment: str, log_dir: Path, overrides: Sequence[str],
