@@ -242,6 +242,9 @@ class HomographyDataModule(PairDataModule):
             training pairs are all pairs of ``V`` views of one crop
             (:func:`~dg_plugin.homography.make_homography_views`), ``V (V - 1) / 2`` pairs per
             ``V`` extractions; view group ``g`` uses training photograph ``g mod n``.
+        train_roots: more folders of photographs (searched recursively), added to the train
+            split only, after the train photographs of ``root``: val and test stay those of
+            ``root``, so adding photographs for training never changes an evaluation.
     """
 
     def __init__(self, cache_dir: str, root: str | None = None,
@@ -253,7 +256,8 @@ class HomographyDataModule(PairDataModule):
                  homography: Mapping[str, Any] | None = None,
                  photometric: Mapping[str, Any] | bool | None = True, match_px: float = 3.0,
                  unmatchable_px: float = 5.0, seed: int = 0, batch_size: int = 8,
-                 num_workers: int = 0, pin_memory: bool = False, train_views: int = 0) -> None:
+                 num_workers: int = 0, pin_memory: bool = False, train_views: int = 0,
+                 train_roots: Sequence[str] | None = None) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)
         if len(image_size) != 2 or min(int(v) for v in image_size) <= 0:
@@ -290,8 +294,15 @@ class HomographyDataModule(PairDataModule):
         """The photographs of each split."""
         if self._photos is None:
             hp = self.hparams
-            self._photos = split_photos(list_photos(hp.root), hp.val_fraction, hp.test_fraction,
-                                        hp.val_photos, hp.test_photos)
+            photos = split_photos(list_photos(hp.root), hp.val_fraction, hp.test_fraction,
+                                  hp.val_photos, hp.test_photos)
+            for extra in hp.train_roots or ():
+                if not Path(extra).is_dir():
+                    raise FileNotFoundError(
+                        f"data.train_roots: {extra} is not a folder of photographs (the release "
+                        f"recipe's wallpapers: python tools/fetch_photos.py)")
+                photos["train"].extend(list_photos(extra))
+            self._photos = photos
         return self._photos
 
     def pair_seed(self, split: str, index: int) -> list[int]:

@@ -324,3 +324,43 @@ def test_train_views_share_extractions(tmp_path):
     assert error.max() <= 3.0 + 1e-6
     with pytest.raises(ValueError, match="train_views"):
         HomographyDataModule(cache_dir=str(tmp_path), train_views=1)
+
+
+def test_train_roots_add_photographs_to_the_train_split_only(tmp_path):
+    extra = tmp_path / "extra"
+    (extra / "nested").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for name in ("nested/alpha.png", "beta.jpg"):
+        cv2.imwrite(str(extra / name), rng.integers(0, 255, (120, 160, 3), dtype=np.uint8))
+    plain = HomographyDataModule(cache_dir=str(tmp_path / "c")).photos()
+    more = HomographyDataModule(cache_dir=str(tmp_path / "c"), train_roots=[str(extra)]).photos()
+    assert more["val"] == plain["val"] and more["test"] == plain["test"]
+    assert more["train"][:len(plain["train"])] == plain["train"]
+    assert [p.name for p in more["train"][len(plain["train"]):]] == ["beta.jpg", "alpha.png"]
+    with pytest.raises(FileNotFoundError, match="data.train_roots.*fetch_photos"):
+        HomographyDataModule(cache_dir=str(tmp_path / "c"),
+                             train_roots=[str(tmp_path / "missing")]).photos()
+
+
+def test_fetch_photos_picks_the_listed_photographs_and_the_largest_plasma_file(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "fetch_photos", Path(__file__).parents[1] / "tools" / "fetch_photos.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    mate = tmp_path / "usr/share/backgrounds/mate/nature"
+    mate.mkdir(parents=True)
+    for name in tool.MATE + ("Storm",):
+        (mate / f"{name}.jpg").write_bytes(b"x")
+    for name in tool.PLASMA:
+        images = tmp_path / f"usr/share/wallpapers/{name}/contents/images"
+        images.mkdir(parents=True)
+        (images / "720x1440.jpg").write_bytes(b"small")
+        (images / "5120x2880.png").write_bytes(b"the largest one")
+    found = tool.sources(tmp_path)
+    assert len(found) == len(tool.MATE) + len(tool.PLASMA) and "Storm.jpg" not in found
+    assert found["EveningGlow.png"].name == "5120x2880.png"
+    (mate / "Wood.jpg").unlink()
+    with pytest.raises(FileNotFoundError, match="Wood"):
+        tool.sources(tmp_path)

@@ -617,3 +617,47 @@ def test_instance_moved_uses_box_corners_and_treats_a_stopped_car_as_static():
     same_time = SimpleNamespace(timestamp=0.0, instance_poses=pose1)
     assert not any(instance_moved(seq, frame0, same_time).values())
     assert instance_moved(SimpleNamespace(), frame0, frame1) is None
+
+
+def test_static_residual_is_the_distance_to_the_disparity_segment_hand_computed():
+    """f = 100 px, b = 0.5 m, the camera moves 1 m along +x; the keypoint at the principal
+    point has depth 10 m, so disparity 5 px and, with 1 px of uncertainty, depth 8.33-12.5 m:
+    a static point lands 12 to 8 px left of the principal point in image 1."""
+    from dg_plugin.labels.moving import static_residuals
+
+    K = np.array([[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]])
+    T_0to1 = translation(-1.0, 0.0, 0.0)
+    depth = np.full((80, 100), 10.0)
+    keypoints0 = np.array([[50.0, 40.0]] * 4)
+    keypoints1 = np.array([[40.0, 40.0], [40.0, 47.0], [30.0, 40.0], [50.0, 40.0]])
+    residual = static_residuals(keypoints0, keypoints1, depth, K, T_0to1, 0.5, 1.0)
+    np.testing.assert_allclose(residual, [0.0, 7.0, 8.0, 8.0], atol=1e-9)
+    # Without depth the whole ray (0.5 m to 1000 m: 200 px to 0.1 px left) is allowed.
+    residual = static_residuals(keypoints0, keypoints1, np.full((80, 100), np.nan), K, T_0to1,
+                                0.5, 1.0)
+    np.testing.assert_allclose(residual, [0.0, 7.0, 0.0, 0.1], atol=1e-9)
+
+
+def test_epipolar_test_finds_the_oncoming_car_beyond_the_decision_range(scene):
+    """Both cars farther than max_depth = 5 m: the Chamfer test leaves both undecided; the
+    epipolar test of their own keypoints finds the oncoming car moving and leaves the parked
+    car undecided (its residual is small), so its keypoints stay unlabelled, not -1."""
+    from dataclasses import replace
+
+    config = replace(CONFIG, moving=labels.MovingConfig(max_depth=5.0, epipolar_px=5.0))
+    plain = replace(CONFIG, moving=labels.MovingConfig(max_depth=5.0))
+    label = labels.compute_pair_labels(scene, Pair(2, 4), sift, SGBM_TEST, config)
+    without = labels.compute_pair_labels(scene, Pair(2, 4), sift, SGBM_TEST, plain)
+    np.testing.assert_array_equal(without["instance_undecided"], [True, True])
+    assert np.isnan(without["instance_epipolar"]).all()
+    np.testing.assert_array_equal(label["instance_moving"], [False, True])
+    np.testing.assert_array_equal(label["instance_undecided"], [True, False])
+    assert label["instance_epipolar"][0] < 5.0 < label["instance_epipolar"][1]
+    for side in "01":
+        on_moving_car = label[f"instance{side}"] == 2
+        np.testing.assert_array_equal(label[f"moving{side}"], on_moving_car)
+        assert (label[f"gt_matches{side}"][on_moving_car] == -1).all()
+        assert (without[f"gt_matches{side}"][on_moving_car] == -2).all()
+        assert (label[f"gt_matches{side}"][label[f"instance{side}"] == 1] == -2).all()
+    with pytest.raises(ValueError, match="epipolar_px"):
+        labels.MovingConfig(epipolar_px=0.0)

@@ -30,7 +30,8 @@ from typing import Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # eval.py's checkpoint rule, dg_plugin from a checkout
-STAGES = (("1_homography", "release_disk_homography"), ("2_street", "release_disk_street"))
+STAGES = (("1_homography", "release_disk_homography"), ("1b_wallpapers", "release_disk_wallpapers"),
+          ("2_street", "release_disk_street"))
 DEFAULT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-disk"
 
 

@@ -21,6 +21,7 @@ num_train_pairs: 300            # training pairs (pair i uses train photo i mod 
 num_val_pairs: 20               # validation pairs
 num_test_pairs: 60              # test pairs
 train_views: 0                  # 0: each training pair = 2 new images; V >= 2: all V(V-1)/2 pairs of V views of one crop (V extractions)
+train_roots: []                 # more photo folders for the train split only (val / test stay those of root)
 val_fraction: 0.1               # share of scene groups used for val (when val_photos is null)
 test_fraction: 0.2              # share of scene groups used for test (when test_photos is null)
 val_photos: null                # explicit val photo stems, e.g. [coffee]; null = the hash rule

@@ -1,8 +1,8 @@
 # @package _global_
 # Stage 2 of the release recipe of `dynamicglue-disk` (docs/models.md; tools/train_release.py):
-# from the homography stage's best weights, DynamicGlue learns the street scenes' epipolar and
+# from the homography stages' best weights, DynamicGlue learns the street scenes' epipolar and
 # time edge features and to refuse keypoints on moving objects (labels of datamodules/street.py).
-#   python train.py experiment=release_disk_street init_from=logs/release/disk/1_homography/checkpoints/<best>.ckpt
+#   python train.py experiment=release_disk_street init_from=logs/release/disk/1b_wallpapers/checkpoints/<best>.ckpt
 defaults:
   - override /data: street
   - override /features: disk
@@ -13,6 +13,10 @@ tags: [release, disk, street]
 
 data:
   num_train_sequences: 5           # the DISK street set of the zoo (experiment=zoo_street_disk)
+  moving:
+    epipolar_px: 5.0               # the epipolar test of instances the Chamfer test leaves undecided
+                                   # (dg_plugin.labels.moving): 2.4x the moving keypoints labelled
+                                   # non-matchable in the training split, flag precision 0.98 (docs/street.md)
 
 model:
   matcher_conf:

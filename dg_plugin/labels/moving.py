@@ -22,6 +22,20 @@ apart, where pedestrians move 0.1-1 m and cars slide along their own length:
   is *undecided* (its keypoints unlabelled) instead of guessed.
 
 ``percentile=None, covisible=False, max_depth=None, threshold=5.0`` is the paper's test.
+
+**Epipolar test of undecided instances** (``epipolar_px``, off by default): beyond the decision
+range most instances cannot be decided from their clouds, yet a car crossing 30 m ahead moves
+tens of pixels in 0.2 s. :func:`epipolar_moving_instances` tests such an instance with its own
+keypoints instead of its depth: mutual nearest neighbours of the descriptors *within* the
+instance (the tracker's id in both frames) are checked against the static hypothesis. A static
+point of depth z lands, in the other image, on the projection of its viewing ray between the
+depths that the stereo disparity allows (``fb/(d + e)`` to ``fb/(d - e)``, ``e`` =
+``epipolar_disparity_px``; the whole ray where the keypoint has no depth); the residual is the
+distance of the partner to that segment. The instance is moving when the median residual of at
+least ``epipolar_min_matches`` matches exceeds ``epipolar_px``. A small residual is no proof of
+rest (a motion along the epipolar line leaves none), so such instances stay undecided.
+Measured on the release data (``docs/street.md``): at 5 px, instance precision / recall 0.95 /
+0.48 on the undecided instances of the training split, 1.00 / 0.31 on the validation split.
 """
 
 from __future__ import annotations
@@ -51,6 +65,11 @@ class MovingConfig:
         max_points: clouds are subsampled (deterministically, evenly) to this many points.
         erosion_px: the instance mask is eroded by this many pixels before lifting.
         occlusion_tolerance: relative depth margin of the co-visibility test.
+        epipolar_px: the epipolar test of undecided instances (module docstring): moving when
+            the median residual exceeds this many pixels; None = off.
+        epipolar_disparity_px: disparity uncertainty (pixels) that bounds a static point's
+            depth in that test.
+        epipolar_min_matches: mutual nearest neighbours an instance needs for that test.
     """
 
     threshold: float = 0.3
@@ -61,6 +80,9 @@ class MovingConfig:
     max_points: int = 2000
     erosion_px: int = 2
     occlusion_tolerance: float = 0.1
+    epipolar_px: float | None = None
+    epipolar_disparity_px: float = 1.0
+    epipolar_min_matches: int = 3
 
     def __post_init__(self) -> None:
         if self.percentile is not None and not 0.0 <= self.percentile <= 100.0:
@@ -68,6 +90,13 @@ class MovingConfig:
                              f"{self.percentile}")
         if self.threshold <= 0:
             raise ValueError(f"MovingConfig.threshold must be positive, got {self.threshold}")
+        if self.epipolar_px is not None and self.epipolar_px <= 0:
+            raise ValueError(f"MovingConfig.epipolar_px must be positive or None, got "
+                             f"{self.epipolar_px}")
+        if self.epipolar_disparity_px <= 0 or self.epipolar_min_matches < 1:
+            raise ValueError(f"MovingConfig needs epipolar_disparity_px > 0 and "
+                             f"epipolar_min_matches >= 1, got {self.epipolar_disparity_px} and "
+                             f"{self.epipolar_min_matches}")
 
 
 def _statistic(distances: np.ndarray, percentile: float | None) -> float:
@@ -182,3 +211,94 @@ def detect_moving_instances(instance0: np.ndarray, depth0: np.ndarray, T_world_c
         instance_ids=ids, chamfer=chamfer, moving=moving, undecided=undecided,
         only_in0=np.array([i not in ids1 for i in ids.tolist()], dtype=bool),
         only_in1=np.array([i not in ids0 for i in ids.tolist()], dtype=bool))
+
+
+def _segment_distance(points: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """``(N,)`` distance of each point to its segment ``start -> end`` (all ``(N, 2)``)."""
+    direction = end - start
+    length2 = np.maximum((direction * direction).sum(1), 1e-12)
+    t = np.clip(((points - start) * direction).sum(1) / length2, 0.0, 1.0)
+    return np.linalg.norm(points - (start + t[:, None] * direction), axis=1)
+
+
+def static_residuals(keypoints0: np.ndarray, keypoints1: np.ndarray, depth0: np.ndarray,
+                     K: np.ndarray, T_0to1: np.ndarray, baseline: float,
+                     disparity_px: float = 1.0, max_depth: float = 1000.0) -> np.ndarray:
+    """``(N,)`` pixels between ``keypoints1`` and where their partners ``keypoints0`` land in
+    image 1 if static: the projected viewing-ray segment of the depths the disparity allows
+    (``f b / (d +- disparity_px)``), or of the whole ray (0.5 m to ``max_depth``) without depth
+    at the keypoint (module docstring); NaN where that part of the ray is behind camera 1."""
+    from dg_plugin.labels.projection import lift, project, sample_map, transform_points
+
+    keypoints0 = np.asarray(keypoints0, np.float64).reshape(-1, 2)
+    keypoints1 = np.asarray(keypoints1, np.float64).reshape(-1, 2)
+    focal_baseline = float(K[0, 0]) * float(baseline)
+    z = sample_map(np.asarray(depth0, np.float64), keypoints0, "nearest")
+    known = np.isfinite(z) & (z > 0)
+    disparity = np.where(known, focal_baseline / np.where(known, z, 1.0), 1.0)
+    near = np.where(known, focal_baseline / (disparity + disparity_px), 0.5)
+    far_disparity = disparity - disparity_px
+    far = np.where(known & (far_disparity > 0),
+                   focal_baseline / np.maximum(far_disparity, 1e-9), max_depth)
+    far = np.minimum(np.maximum(far, near), max_depth)
+    # Only the part of the ray in front of camera 1 projects (z1 >= 0.1 m): the near end
+    # moves up to where the ray crosses that plane; a ray wholly behind it gives NaN.
+    T_0to1 = np.asarray(T_0to1, np.float64)
+    rays = lift(keypoints0, np.ones(len(keypoints0)), K)
+    slope = rays @ T_0to1[2, :3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        crossing = (0.1 - T_0to1[2, 3]) / slope
+    near = np.where(slope > 0, np.maximum(near, crossing), near)
+    visible = np.where(slope > 0, far >= near, T_0to1[2, 3] + slope * far >= 0.1)
+    ends = [project(K, transform_points(T_0to1, lift(keypoints0, depth, K)))[0]
+            for depth in (near, far)]
+    distance = _segment_distance(keypoints1, ends[0], ends[1])
+    distance[~visible] = np.nan
+    return distance
+
+
+def epipolar_moving_instances(instance_ids: np.ndarray, keypoints0: np.ndarray,
+                              descriptors0: np.ndarray, instance0: np.ndarray,
+                              keypoints1: np.ndarray, descriptors1: np.ndarray,
+                              instance1: np.ndarray, depth0: np.ndarray, K: np.ndarray,
+                              T_0to1: np.ndarray, baseline: float,
+                              config: MovingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The epipolar test (module docstring) of each id of ``instance_ids``.
+
+    Args:
+        instance_ids: ``(I,)`` ids to test.
+        keypoints0/1, descriptors0/1: ``(N, 2)`` / ``(N, D)`` of both images. Mutual nearest
+            neighbours by dot product (for unit descriptors the same pairs as kornia's
+            ``match_mnn``, which the labels, being numpy, do not call).
+        instance0/1: ``(N,)`` id under each keypoint (0 = static background).
+        depth0: ``(H, W)`` metres of image 0 (NaN = none).
+        K, T_0to1, baseline: intrinsics, ``X_cam1 = T_0to1 X_cam0``, stereo baseline (metres).
+
+    Returns:
+        ``(I,)`` median residual in pixels (NaN: fewer than ``epipolar_min_matches``
+        matches) and ``(I,)`` bool moving (median above ``config.epipolar_px``).
+    """
+    if config.epipolar_px is None:
+        raise ValueError("epipolar_moving_instances needs MovingConfig.epipolar_px")
+    residual = np.full(len(instance_ids), np.nan)
+    descriptors0 = np.asarray(descriptors0, np.float32)
+    descriptors1 = np.asarray(descriptors1, np.float32)
+    for k, instance_id in enumerate(np.asarray(instance_ids).tolist()):
+        rows0 = np.flatnonzero(instance0 == instance_id)
+        rows1 = np.flatnonzero(instance1 == instance_id)
+        if min(len(rows0), len(rows1)) < config.epipolar_min_matches:
+            continue
+        similarity = descriptors0[rows0] @ descriptors1[rows1].T
+        forward, backward = similarity.argmax(1), similarity.argmax(0)
+        mutual = backward[forward] == np.arange(len(rows0))
+        if mutual.sum() < config.epipolar_min_matches:
+            continue
+        distances = static_residuals(keypoints0[rows0[mutual]],
+                                     keypoints1[rows1[forward[mutual]]], depth0, K, T_0to1,
+                                     baseline, config.epipolar_disparity_px)
+        distances = distances[np.isfinite(distances)]
+        if len(distances) >= config.epipolar_min_matches:
+            residual[k] = float(np.median(distances))
+    with np.errstate(invalid="ignore"):
+        moving = residual > config.epipolar_px
+    return residual, moving

@@ -13,7 +13,10 @@ Per pair (:func:`compute_pair_labels`):
    (:mod:`dg_plugin.labels.moving`). Keypoints on moving instances become non-matchable (-1)
    and leave their partners unlabelled; keypoints on an instance absent from the other frame's
    mask cannot be seen there (-1); on an undecided instance (too few depth points) they are
-   unlabelled (-2). Stereo pairs (``Δt = 0``) keep everything matchable.
+   unlabelled (-2). With ``MovingConfig.epipolar_px`` set, the undecided instances get the
+   epipolar test of their own keypoints (:func:`dg_plugin.labels.moving.
+   epipolar_moving_instances`); those it finds moving are non-matchable (-1) like the others.
+   Stereo pairs (``Δt = 0``) keep everything matchable.
 
 A temporal pair with a frame without a valid pose is skipped and counted.
 
@@ -35,7 +38,8 @@ import numpy as np
 
 from dg_plugin.depth import SGBMDepth, warp_depth_left_to_right
 from dg_plugin.io import TEMP_SUFFIX, atomic_open
-from dg_plugin.labels.moving import MovingConfig, detect_moving_instances
+from dg_plugin.labels.moving import MovingConfig, detect_moving_instances, \
+    epipolar_moving_instances
 from dg_plugin.labels.pairs import Pair
 from dg_plugin.labels.projection import INTERPOLATIONS, exclude_keypoints, project_labels, \
     sample_map
@@ -59,6 +63,7 @@ NPZ_KEYS = (
     "image_path0", "image_path1", "image_id0", "image_id1",  # () str
     "index0", "index1", "pair_kind", "depth_source",  # frame indices, "temporal"/"stereo"
     "instance_ids", "instance_chamfer", "instance_moving", "instance_undecided",  # (I,)
+    "instance_epipolar",  # (I,) float64 median epipolar residual, px (NaN: not tested)
     "label_config",  # () str, JSON of the LabelConfig
 )
 
@@ -211,14 +216,23 @@ def compute_pair_labels(seq: Any, pair: Pair, features_fn: FeaturesFn,
     moving0, moving1 = np.zeros(len(kp0), bool), np.zeros(len(kp1), bool)
     ids = np.zeros(0, np.int64)
     chamfer, instance_moving, undecided = np.zeros(0), np.zeros(0, bool), np.zeros(0, bool)
+    epipolar = np.zeros(0)
     if not stereo and t1 != t0 and instance_map0 is not None and instance_map1 is not None:
         result = detect_moving_instances(np.asarray(instance_map0), depth0, pose0,
                                          np.asarray(instance_map1), depth1, pose1, K,
                                          config.moving)
         ids, chamfer = result.instance_ids, result.chamfer
-        instance_moving, undecided = result.moving, result.undecided
-        moving0, moving1 = np.isin(instance0, ids[result.moving]), np.isin(instance1,
-                                                                            ids[result.moving])
+        instance_moving, undecided = result.moving.copy(), result.undecided.copy()
+        epipolar = np.full(len(ids), np.nan)
+        if config.moving.epipolar_px is not None and undecided.any():
+            tested = np.flatnonzero(undecided)
+            epipolar[tested], found = epipolar_moving_instances(
+                ids[tested], kp0, feats0["descriptors"], instance0, kp1, feats1["descriptors"],
+                instance1, depth0, K, T_0to1, baseline, config.moving)
+            instance_moving[tested[found]] = True
+            undecided[tested[found]] = False
+        moving0, moving1 = np.isin(instance0, ids[instance_moving]), np.isin(
+            instance1, ids[instance_moving])
         gt0, gt1 = exclude_keypoints(gt0, gt1, moving0, moving1, -1)
         gt0, gt1 = exclude_keypoints(gt0, gt1, np.isin(instance0, ids[result.only_in0]),
                                      np.isin(instance1, ids[result.only_in1]), -1)
@@ -258,6 +272,7 @@ def compute_pair_labels(seq: Any, pair: Pair, features_fn: FeaturesFn,
         "depth_source": np.array(str(getattr(depth_source, "name", type(depth_source).__name__))),
         "instance_ids": ids, "instance_chamfer": chamfer,
         "instance_moving": instance_moving, "instance_undecided": undecided,
+        "instance_epipolar": epipolar,
         "label_config": np.array(json.dumps(asdict(config), sort_keys=True)),
     }
 

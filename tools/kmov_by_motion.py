@@ -1,0 +1,137 @@
+"""K_mov of matchers on the street test split, by how far each moving keypoint moves *in the image*.
+
+::
+
+    python tools/kmov_by_motion.py                         # dynamicglue-disk vs lightglue-disk
+    python tools/kmov_by_motion.py --matchers dynamicglue-disk,lightglue-disk,mnn
+
+The metric K_mov (``dg_plugin.metrics``) counts a keypoint as moving when its instance moved
+more than 0.2 m in 3D between the two frames (renderer truth). Many such keypoints barely move
+in the image: a car far ahead driving away, or moving along its viewing ray, stays within a
+pixel of where a static point would be. No geometric test can tell those from static points
+(their matches are epipolar-consistent), and neither can the pipeline's labels
+(``docs/street.md``). This tool splits the moving keypoints of image 0 of every temporal test
+pair by their image-space motion, the distance between
+
+- where the keypoint's 3D point (exact renderer depth) lands in image 1 if it were static, and
+- where it lands after its instance's true motion (renderer poses),
+
+and prints, per bin, the share of those keypoints that each matcher matched. Uses the cached
+DISK features of ``data=street features=disk`` (512 keypoints per image).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+BINS = (0.0, 1.0, 3.0, 10.0, float("inf"))
+
+
+def street_test_pairs(overrides: Sequence[str]) -> list[tuple[Any, Any, Path]]:
+    """``(sequence, pair, label file)`` of every temporal pair of the street test split."""
+    import hydra
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+
+    from train import register_resolvers
+
+    register_resolvers()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="eval", overrides=["data=street", "features=disk", *overrides],
+                      return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    datamodule = hydra.utils.instantiate(cfg.data, _convert_="all")
+    out = []
+    for item in datamodule._prepare_split("test"):
+        for pair in item.pairs:
+            if pair.kind == "temporal":
+                out.append((item.sequence, pair, item.label_dir / f"{pair.name}.npz"))
+    return out
+
+
+def image_motion(seq: Any, pair: Any, keypoints: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    """``(N,)`` pixels between a keypoint's static and true landing points in image 1 (NaN on
+    static keypoints or without depth)."""
+    from dg_plugin.labels.projection import lift, project, sample_map, transform_points
+
+    frame0, frame1 = seq.frame(pair.index0), seq.frame(pair.index1)
+    K = np.asarray(seq.K, np.float64)
+    depth = np.asarray(frame0.depth, np.float64)
+    z = sample_map(depth, keypoints.astype(np.float64), "nearest")
+    world = transform_points(np.asarray(frame0.T_world_cam, np.float64),
+                             lift(keypoints.astype(np.float64), z, K))
+    to_cam1 = np.linalg.inv(np.asarray(frame1.T_world_cam, np.float64))
+    static, _ = project(K, transform_points(to_cam1, world))
+    motion = np.full(len(keypoints), np.nan)
+    poses0, poses1 = frame0.instance_poses, frame1.instance_poses
+    for key in np.unique(instance[instance > 0]).tolist():
+        if key not in poses0 or key not in poses1:
+            continue
+        rows = np.flatnonzero(instance == key)
+        move = np.asarray(poses1[key], np.float64) @ np.linalg.inv(np.asarray(poses0[key],
+                                                                              np.float64))
+        moved, _ = project(K, transform_points(to_cam1, transform_points(move, world[rows])))
+        motion[rows] = np.linalg.norm(moved - static[rows], axis=1)
+    return motion
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    import torch
+
+    from datamodules.street import read_pair
+    from dg_plugin.api import load_matcher
+    from dg_plugin.batching import collate_pairs
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--matchers", default="dynamicglue-disk,lightglue-disk")
+    parser.add_argument("--arg", action="append", default=[], help="extra Hydra override")
+    parser.add_argument("--max-pairs", type=int, default=None, help="first pairs only (a quick look)")
+    args = parser.parse_args(argv)
+    names = args.matchers.split(",")
+    matchers = {name: load_matcher(name).eval() for name in names}
+    motions: list[np.ndarray] = []
+    matched: dict[str, list[np.ndarray]] = {name: [] for name in names}
+    torch.set_grad_enabled(False)
+    for seq, pair, path in street_test_pairs(args.arg)[:args.max_pairs]:
+        data = read_pair(path, "gt")
+        moving = data["moving_gt0"].numpy()
+        if not moving.any():
+            continue
+        with np.load(path) as arrays:
+            instance = arrays["instance0"]
+        motion = image_motion(seq, pair, data["keypoints0"].numpy(), instance)
+        motions.append(motion[moving])
+        batch = collate_pairs([data])
+        for name, matcher in matchers.items():
+            pred = matcher.matcher(batch)
+            matched[name].append(pred["matches0"].reshape(-1).numpy()[moving] > -1)
+    motion = np.concatenate(motions)
+    known = np.isfinite(motion)
+    lines = ["| image motion (px) | moving keypoints | " + " | ".join(
+        f"{n} K_mov (%)" for n in names) + " |", "|---|---:|" + "---:|" * len(names)]
+    result: dict[str, Any] = {}
+    for lo, hi in zip(BINS[:-1], BINS[1:]):
+        sel = known & (motion >= lo) & (motion < hi)
+        shares = {n: 100.0 * np.concatenate(matched[n])[sel].mean() if sel.any() else float("nan")
+                  for n in names}
+        result[f"{lo:g}-{hi:g}"] = {"keypoints": int(sel.sum()), **shares}
+        lines.append(f"| {lo:g} - {hi:g} | {int(sel.sum())} | " +
+                     " | ".join(f"{shares[n]:.1f}" for n in names) + " |")
+    everything = {n: 100.0 * np.concatenate(matched[n]).mean() for n in names}
+    lines.append(f"| all (image 0) | {len(motion)} | " +
+                 " | ".join(f"{everything[n]:.1f}" for n in names) + " |")
+    print("\n".join(lines))
+    result["all"] = {"keypoints": len(motion), **everything}
+    return result
+
+
+if __name__ == "__main__":
+    main()
