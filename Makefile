@@ -28,9 +28,11 @@ test-all: setup
 bench: setup
 	$(PY) bench/bench.py $(ARGS)
 
-# The shipped release model dynamicglue-disk (docs/models.md): both stages, resumable, then export
-# into dg_plugin/pretrained/dynamicglue-disk. ARGS="trainer=gpu" on a GPU.
+# The shipped release model dynamicglue-disk (docs/models.md): the three stages, resumable, then
+# export into dg_plugin/pretrained/dynamicglue-disk. ARGS="trainer=gpu" on a GPU. First the
+# wallpaper photographs of stage 1b (apt-get download of two Debian packages; a setup step).
 release: setup
+	$(PY) tools/fetch_photos.py
 	$(PY) tools/train_release.py $(ARGS)
 
 clean:

@@ -2,18 +2,21 @@
 
 ::
 
-    python tools/train_release.py                 # both stages, then export
+    python tools/train_release.py                 # all stages, then export
     python tools/train_release.py trainer=gpu     # extra Hydra overrides go to every stage
 
 Stages (``conf/experiment/release_disk_*.yaml``), each in a fixed run folder under
 ``logs/release/disk/``:
 
 1. ``release_disk_homography``: DISK keypoints of real photographs under random homographies;
-2. ``release_disk_street``: rendered street scenes with moving objects, initialised
-   (``init_from``) from stage 1's best checkpoint.
+1b. ``release_disk_wallpapers``: the same with 16 more photographs (Debian's wallpaper
+   packages, ``python tools/fetch_photos.py``), initialised (``init_from``) from stage 1's best
+   checkpoint;
+2. ``release_disk_street``: rendered street scenes with moving objects, initialised from stage
+   1b's best checkpoint.
 
 An interrupted stage resumes from its ``last.ckpt`` (``ckpt_path``); a finished stage
-(``done.json``) is skipped. The best checkpoint of stage 2 is exported with
+(``done.json``) is skipped. The best checkpoint of the last stage is exported with
 :func:`dg_plugin.export.export_matcher` to ``--out`` (default: the shipped weights folder
 ``dg_plugin/pretrained/dynamicglue-disk``, fp32). ``--stages`` picks stages.
 """

@@ -1,0 +1,58 @@
+"""tools/train_release.py: the stages chain by init_from, resume from last.ckpt, skip when done."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture()
+def tool():
+    spec = importlib.util.spec_from_file_location("train_release",
+                                                  ROOT / "tools" / "train_release.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_stages_chain_resume_and_skip(tool, tmp_path, monkeypatch):
+    commands = []
+
+    def fake_run(command, check, cwd):
+        commands.append(command)
+        experiment = next(a for a in command if a.startswith("experiment="))
+        name = {e: n for n, e in tool.STAGES}[experiment.split("=", 1)[1]]
+        folder = tool.stage_dir(tmp_path, name) / "checkpoints"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "epoch_003.ckpt").write_bytes(b"best")
+        (folder / "last.ckpt").write_bytes(b"last")
+
+    monkeypatch.setattr(tool.subprocess, "run", fake_run)
+    names = [n for n, _ in tool.STAGES]
+    assert names == ["1_homography", "1b_wallpapers", "2_street"]
+    # Stage 1 finished earlier; stage 1b was interrupted (its last.ckpt exists).
+    first = tool.stage_dir(tmp_path, names[0])
+    (first / "checkpoints").mkdir(parents=True)
+    (first / "done.json").write_text(json.dumps(
+        {"best_checkpoint": str(first / "checkpoints" / "epoch_007.ckpt")}))
+    interrupted = tool.stage_dir(tmp_path, names[1]) / "checkpoints"
+    interrupted.mkdir(parents=True)
+    (interrupted / "last.ckpt").write_bytes(b"last")
+    best = tool.main(["--log-dir", str(tmp_path), "--out", "", "trainer=cpu"])
+    assert len(commands) == 2                         # stage 1 skipped
+    assert f"ckpt_path={interrupted / 'last.ckpt'}" in commands[0]
+    assert not any(a.startswith("init_from=") for a in commands[0])   # resumes instead
+    assert f"init_from={interrupted / 'epoch_003.ckpt'}" in commands[1]
+    assert all("trainer=cpu" in c for c in commands)
+    assert best == tool.stage_dir(tmp_path, names[2]) / "checkpoints" / "epoch_003.ckpt"
+    done = json.loads((tool.stage_dir(tmp_path, names[2]) / "done.json").read_text())
+    assert done["init_from"] == str(interrupted / "epoch_003.ckpt")
+    # A second run finds every stage done and runs nothing.
+    commands.clear()
+    assert tool.main(["--log-dir", str(tmp_path), "--out", ""]) == best
+    assert commands == []
