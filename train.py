@@ -24,6 +24,22 @@ def register_resolvers() -> None:
         OmegaConf.register_new_resolver("dg.env_missing", lambda name: name not in os.environ)
 
 
+def compose_config(config_name: str, overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
+    """``conf/<config_name>.yaml`` composed with ``overrides`` outside ``@hydra.main`` (for tools),
+    with the Hydra config set, so that ``${hydra:...}`` interpolations and the runtime choices
+    (:func:`model_choice`) resolve as in a command-line run."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+
+    register_resolvers()
+    conf_dir = Path(__file__).resolve().parent / "conf"
+    with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):
+        cfg = compose(config_name=config_name, overrides=list(overrides),
+                      return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
 def instantiate_group(cfg: DictConfig | None) -> list[Any]:
     """Instantiate every ``_target_`` entry of a callbacks/logger group, in order."""
     if not cfg:

@@ -33,16 +33,12 @@ MATCHERS = (("LightGlue (authors' DISK weights)", "lightglue-disk"),
 
 
 def compose(overrides: Sequence[str]) -> Any:
-    from hydra import compose as hydra_compose, initialize_config_dir
-
     import sys
 
     sys.path.insert(0, str(ROOT))
-    from train import register_resolvers
+    from train import compose_config
 
-    register_resolvers()
-    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
-        return hydra_compose("eval", overrides=list(overrides), return_hydra_config=False)
+    return compose_config("eval", list(overrides))
 
 
 def caption(picture: np.ndarray, text: str) -> np.ndarray:

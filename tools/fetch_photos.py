@@ -99,7 +99,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--deb-dir", type=Path, default=None,
                         help="folder with the two .deb files (skips apt-get download)")
     args = parser.parse_args(argv)
-    if len(list(args.out.glob("*"))) >= len(MATE) + len(PLASMA):
+    present = [p for p in args.out.glob("*") if not p.name.startswith(".")]  # not a .tmp
+    if len(present) >= len(MATE) + len(PLASMA):
         print(f"{args.out}: already holds the photographs")
         return
     files = fetch(args.out, args.deb_dir)

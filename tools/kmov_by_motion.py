@@ -38,16 +38,10 @@ BINS = (0.0, 1.0, 3.0, 10.0, float("inf"))
 def street_test_pairs(overrides: Sequence[str]) -> list[tuple[Any, Any, Path]]:
     """``(sequence, pair, label file)`` of every temporal pair of the street test split."""
     import hydra
-    from hydra import compose, initialize_config_dir
-    from hydra.core.hydra_config import HydraConfig
 
-    from train import register_resolvers
+    from train import compose_config
 
-    register_resolvers()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose(config_name="eval", overrides=["data=street", "features=disk", *overrides],
-                      return_hydra_config=True)
-    HydraConfig.instance().set_config(cfg)
+    cfg = compose_config("eval", ["data=street", "features=disk", *overrides])
     datamodule = hydra.utils.instantiate(cfg.data, _convert_="all")
     out = []
     for item in datamodule._prepare_split("test"):

@@ -38,18 +38,12 @@ def validate(overrides: Sequence[str]) -> dict[str, float]:
     """Validation metrics (without the ``val/`` prefix) of eval.py's configuration."""
     import hydra
     import lightning as L
-    from hydra import compose, initialize_config_dir
 
     from callbacks.matching_metrics import MatchingMetrics
     from eval import load_module
-    from train import apply_model_overrides, make_trainer, register_resolvers
+    from train import apply_model_overrides, compose_config, make_trainer
 
-    register_resolvers()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose(config_name="eval", overrides=list(overrides), return_hydra_config=True)
-    from hydra.core.hydra_config import HydraConfig
-
-    HydraConfig.instance().set_config(cfg)
+    cfg = compose_config("eval", overrides)
     L.seed_everything(int(cfg.seed), workers=True)
     cfg = apply_model_overrides(cfg)
     module = load_module(cfg, cfg.get("ckpt_path"))
