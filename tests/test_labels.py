@@ -661,3 +661,79 @@ def test_epipolar_test_finds_the_oncoming_car_beyond_the_decision_range(scene):
         assert (label[f"gt_matches{side}"][label[f"instance{side}"] == 1] == -2).all()
     with pytest.raises(ValueError, match="epipolar_px"):
         labels.MovingConfig(epipolar_px=0.0)
+
+
+def _square_mask(left: int, size: tuple[int, int] = (80, 100)) -> np.ndarray:
+    mask = np.zeros(size, np.int32)
+    mask[20:30, left:left + 10] = 7
+    return mask
+
+
+def test_mask_residual_allows_the_disparity_segment_and_measures_the_rest_hand_computed():
+    """f = 100 px, b = 0.5 m, depth 10 m everywhere, the camera moves 1 m along +x: a static
+    pixel lands 12 to 8 px left of where it was (disparity 5 +- 1 px). A 10 x 10 px mask at
+    columns 20-29 seen 10 px left (static) has no residual; seen 16 px left, its columns 26-29
+    miss by 1-4 px in both directions, so the 90th percentile of the 100 pixels is 3.1 px."""
+    from dg_plugin.labels.moving import mask_moving_instances, mask_residuals
+
+    K = np.array([[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]])
+    T_0to1 = translation(-1.0, 0.0, 0.0)
+    depth = np.full((80, 100), 10.0)
+    config = labels.MovingConfig(erosion_px=0, mask_px=2.0)
+    static = mask_residuals(7, _square_mask(20), depth, _square_mask(10), depth, K, T_0to1, 0.5,
+                            config)
+    assert static.shape == (100,) and np.abs(static).max() < 1e-9
+    moved = mask_residuals(7, _square_mask(20), depth, _square_mask(4), depth, K, T_0to1, 0.5,
+                           config)
+    np.testing.assert_allclose(np.sort(moved), np.repeat([0.0, 1, 2, 3, 4], [60, 10, 10, 10, 10]),
+                               atol=1e-9)
+    residual, moving = mask_moving_instances(np.array([7]), _square_mask(20), depth,
+                                             _square_mask(4), depth, K, T_0to1, 0.5, config)
+    np.testing.assert_allclose(residual, [3.1], atol=1e-9)
+    assert moving.tolist() == [True]
+    residual, moving = mask_moving_instances(np.array([7, 9]), _square_mask(20), depth,
+                                             _square_mask(10), depth, K, T_0to1, 0.5, config)
+    np.testing.assert_allclose(residual[:1], [0.0], atol=1e-9)
+    assert np.isnan(residual[1]) and moving.tolist() == [False, False]  # id 9: in no mask
+
+
+def test_mask_residual_skips_pixels_hidden_or_without_depth():
+    """Pixels without depth have no segment; a pixel whose static position is covered by a
+    nearer object in image b is not counted (its absence there is no motion)."""
+    from dg_plugin.labels.moving import mask_residuals
+
+    K = np.array([[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]])
+    depth = np.full((80, 100), 10.0)
+    config = labels.MovingConfig(erosion_px=0)
+    holes = depth.copy()
+    holes[20:30, 20:25] = np.nan
+    residual = mask_residuals(7, _square_mask(20), holes, _square_mask(20), depth, K, np.eye(4),
+                              0.5, config)
+    assert residual.shape == (50,) and np.abs(residual).max() < 1e-9
+    # In image b a nearer pole (id 3, 5 m) covers columns 20-24 of the car, whose mask there
+    # keeps only columns 25-29: only the visible half of image a's pixels counts, with no residual.
+    covered = _square_mask(20)
+    covered[:, 20:25] = 3
+    near = depth.copy()
+    near[:, 20:25] = 5.0
+    residual = mask_residuals(7, _square_mask(20), depth, covered, near, K, np.eye(4), 0.5, config)
+    assert residual.shape == (50,) and np.abs(residual).max() < 1e-9
+    with pytest.raises(ValueError, match="mask_px"):
+        labels.MovingConfig(mask_px=-1.0)
+
+
+def test_mask_test_finds_the_oncoming_car_without_keypoint_matches(scene):
+    """The same scene as the epipolar test, with the mask test alone: the oncoming car's mask
+    lands 8 px from where a static object would be, the parked car's 0.4 px (SGBM depth)."""
+    from dataclasses import replace
+
+    config = replace(CONFIG, moving=labels.MovingConfig(max_depth=5.0, mask_px=2.0))
+    label = labels.compute_pair_labels(scene, Pair(2, 4), sift, SGBM_TEST, config)
+    np.testing.assert_array_equal(label["instance_moving"], [False, True])
+    np.testing.assert_array_equal(label["instance_undecided"], [True, False])
+    assert label["instance_mask"][0] < 1.0 and label["instance_mask"][1] > 5.0
+    assert np.isnan(label["instance_epipolar"]).all()  # the epipolar test is off
+    for side in "01":
+        on_moving_car = label[f"instance{side}"] == 2
+        np.testing.assert_array_equal(label[f"moving{side}"], on_moving_car)
+        assert (label[f"gt_matches{side}"][on_moving_car] == -1).all()

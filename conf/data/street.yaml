@@ -33,6 +33,7 @@ moving:                         # the Chamfer test of moving instances (dg_plugi
   covisible: true               # only points the static hypothesis puts in view of the other frame
   max_depth: 20.0               # undecided beyond this median depth, metres; null = any range
   epipolar_px: null             # epipolar test of undecided instances (their own keypoints), px; null = off (release recipe: 5)
+  mask_px: null                 # mask test of instances still undecided (their tracker masks), px; null = off (release recipe: 2)
 label_workers: 0                # processes for labelling (0 = in the main process)
 batch_size: 8                   # pairs per batch
 num_workers: 0                  # DataLoader worker processes

@@ -36,6 +36,17 @@ least ``epipolar_min_matches`` matches exceeds ``epipolar_px``. A small residual
 rest (a motion along the epipolar line leaves none), so such instances stay undecided.
 Measured on the release data (``docs/street.md``): at 5 px, instance precision / recall 0.95 /
 0.48 on the undecided instances of the training split, 1.00 / 0.31 on the validation split.
+
+**Mask test of instances still undecided** (``mask_px``, off by default): most of the rest
+have too few keypoints for mutual matches, but every pixel of their tracker mask has a
+static-hypothesis segment (as above, from its own depth). :func:`mask_moving_instances` measures
+how far those segments land from the instance's mask in the other image, in both directions,
+over the pixels with depth that are in view there and not hidden by something nearer; the
+instance is moving when the mean of the two directions' ``mask_percentile`` exceeds
+``mask_px``. A static object's segments fall inside its own mask (90th percentile at most
+0.42 px for 90% of the static keypoints' instances); a motion shows at the mask's leading and
+trailing edges, hence a high percentile. Measured on the release data (``docs/street.md``): at
+the 90th percentile and 2 px, instance flag precision 0.985 on the training split.
 """
 
 from __future__ import annotations
@@ -70,6 +81,9 @@ class MovingConfig:
         epipolar_disparity_px: disparity uncertainty (pixels) that bounds a static point's
             depth in that test.
         epipolar_min_matches: mutual nearest neighbours an instance needs for that test.
+        mask_px: the mask test of instances still undecided (module docstring): moving when
+            the residual exceeds this many pixels; None = off.
+        mask_percentile: per-direction percentile of the mask test's pixel residuals.
     """
 
     threshold: float = 0.3
@@ -83,6 +97,8 @@ class MovingConfig:
     epipolar_px: float | None = None
     epipolar_disparity_px: float = 1.0
     epipolar_min_matches: int = 3
+    mask_px: float | None = None
+    mask_percentile: float = 90.0
 
     def __post_init__(self) -> None:
         if self.percentile is not None and not 0.0 <= self.percentile <= 100.0:
@@ -93,6 +109,12 @@ class MovingConfig:
         if self.epipolar_px is not None and self.epipolar_px <= 0:
             raise ValueError(f"MovingConfig.epipolar_px must be positive or None, got "
                              f"{self.epipolar_px}")
+        if self.mask_px is not None and self.mask_px <= 0:
+            raise ValueError(f"MovingConfig.mask_px must be positive or None, got "
+                             f"{self.mask_px}")
+        if not 0.0 <= self.mask_percentile <= 100.0:
+            raise ValueError(f"MovingConfig.mask_percentile must be in [0, 100], got "
+                             f"{self.mask_percentile}")
         if self.epipolar_disparity_px <= 0 or self.epipolar_min_matches < 1:
             raise ValueError(f"MovingConfig needs epipolar_disparity_px > 0 and "
                              f"epipolar_min_matches >= 1, got {self.epipolar_disparity_px} and "
@@ -221,17 +243,18 @@ def _segment_distance(points: np.ndarray, start: np.ndarray, end: np.ndarray) ->
     return np.linalg.norm(points - (start + t[:, None] * direction), axis=1)
 
 
-def static_residuals(keypoints0: np.ndarray, keypoints1: np.ndarray, depth0: np.ndarray,
-                     K: np.ndarray, T_0to1: np.ndarray, baseline: float,
-                     disparity_px: float = 1.0, max_depth: float = 1000.0) -> np.ndarray:
-    """``(N,)`` pixels between ``keypoints1`` and where their partners ``keypoints0`` land in
-    image 1 if static: the projected viewing-ray segment of the depths the disparity allows
-    (``f b / (d +- disparity_px)``), or of the whole ray (0.5 m to ``max_depth``) without depth
-    at the keypoint (module docstring); NaN where that part of the ray is behind camera 1."""
-    from dg_plugin.labels.projection import lift, project, sample_map, transform_points
+def static_segments(keypoints0: np.ndarray, depth0: np.ndarray, K: np.ndarray,
+                    T_0to1: np.ndarray, baseline: float, disparity_px: float = 1.0,
+                    max_depth: float = 1000.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where ``keypoints0 (N, 2)`` land in image 1 if static: the projected viewing-ray segment
+    of the depths that the disparity allows (``f b / (d +- disparity_px)``), or of the whole ray
+    (0.5 m to ``max_depth``) without depth at the keypoint (module docstring).
 
+    Returns:
+        ``(N, 2)`` near and ``(N, 2)`` far ends in pixels of image 1, and ``(N,)`` bool: some
+        part of the ray is in front of camera 1 (only that part is projected).
+    """
     keypoints0 = np.asarray(keypoints0, np.float64).reshape(-1, 2)
-    keypoints1 = np.asarray(keypoints1, np.float64).reshape(-1, 2)
     focal_baseline = float(K[0, 0]) * float(baseline)
     z = sample_map(np.asarray(depth0, np.float64), keypoints0, "nearest")
     known = np.isfinite(z) & (z > 0)
@@ -242,7 +265,7 @@ def static_residuals(keypoints0: np.ndarray, keypoints1: np.ndarray, depth0: np.
                    focal_baseline / np.maximum(far_disparity, 1e-9), max_depth)
     far = np.minimum(np.maximum(far, near), max_depth)
     # Only the part of the ray in front of camera 1 projects (z1 >= 0.1 m): the near end
-    # moves up to where the ray crosses that plane; a ray wholly behind it gives NaN.
+    # moves up to where the ray crosses that plane; a ray wholly behind it is not visible.
     T_0to1 = np.asarray(T_0to1, np.float64)
     rays = lift(keypoints0, np.ones(len(keypoints0)), K)
     slope = rays @ T_0to1[2, :3]
@@ -250,9 +273,21 @@ def static_residuals(keypoints0: np.ndarray, keypoints1: np.ndarray, depth0: np.
         crossing = (0.1 - T_0to1[2, 3]) / slope
     near = np.where(slope > 0, np.maximum(near, crossing), near)
     visible = np.where(slope > 0, far >= near, T_0to1[2, 3] + slope * far >= 0.1)
-    ends = [project(K, transform_points(T_0to1, lift(keypoints0, depth, K)))[0]
-            for depth in (near, far)]
-    distance = _segment_distance(keypoints1, ends[0], ends[1])
+    start, end = (project(K, transform_points(T_0to1, lift(keypoints0, depth, K)))[0]
+                  for depth in (near, far))
+    return start, end, visible
+
+
+def static_residuals(keypoints0: np.ndarray, keypoints1: np.ndarray, depth0: np.ndarray,
+                     K: np.ndarray, T_0to1: np.ndarray, baseline: float,
+                     disparity_px: float = 1.0, max_depth: float = 1000.0) -> np.ndarray:
+    """``(N,)`` pixels between ``keypoints1`` and the segment where their partners
+    ``keypoints0`` land in image 1 if static (:func:`static_segments`); NaN where that part of
+    the ray is behind camera 1."""
+    start, end, visible = static_segments(keypoints0, depth0, K, T_0to1, baseline,
+                                          disparity_px, max_depth)
+    keypoints1 = np.asarray(keypoints1, np.float64).reshape(-1, 2)
+    distance = _segment_distance(keypoints1, start, end)
     distance[~visible] = np.nan
     return distance
 
@@ -301,4 +336,83 @@ def epipolar_moving_instances(instance_ids: np.ndarray, keypoints0: np.ndarray,
             residual[k] = float(np.median(distances))
     with np.errstate(invalid="ignore"):
         moving = residual > config.epipolar_px
+    return residual, moving
+
+
+def _mask_pixels(instance: np.ndarray, instance_id: int, erosion_px: int) -> np.ndarray:
+    """``(P, 2)`` (x, y) pixels of one instance's mask, eroded by ``erosion_px``."""
+    import cv2
+
+    mask = (instance == instance_id).astype(np.uint8)
+    if erosion_px > 0:
+        mask = cv2.erode(mask, np.ones((2 * erosion_px + 1,) * 2, np.uint8))
+    rows, cols = np.nonzero(mask)
+    return np.stack([cols, rows], 1).astype(np.float64)
+
+
+def mask_residuals(instance_id: int, instance_a: np.ndarray, depth_a: np.ndarray,
+                   instance_b: np.ndarray, depth_b: np.ndarray, K: np.ndarray,
+                   T_a_to_b: np.ndarray, baseline: float, config: MovingConfig,
+                   samples: int = 9) -> np.ndarray:
+    """``(P,)`` pixels between the static-hypothesis segments of an instance's mask pixels of
+    image a (:func:`static_segments`, pixels with depth only) and its mask in image b; only the
+    pixels whose segment is in view of image b and not hidden there by something nearer."""
+    height, width = instance_b.shape
+    pixels = _mask_pixels(instance_a, instance_id, config.erosion_px)
+    pixels = pixels[np.isfinite(depth_a[pixels[:, 1].astype(np.int64),
+                                        pixels[:, 0].astype(np.int64)])]
+    target = _mask_pixels(instance_b, instance_id, 0)
+    if len(pixels) == 0 or len(target) == 0:
+        return np.zeros(0)
+    if len(pixels) > config.max_points:
+        pixels = pixels[np.linspace(0, len(pixels) - 1, config.max_points).round().astype(int)]
+    start, end, visible = static_segments(pixels, depth_a, K, T_a_to_b, baseline,
+                                          config.epipolar_disparity_px)
+    # Co-visibility at the measured depth: inside image b and not behind a nearer pixel of
+    # another instance or of the static world there.
+    z_a = sample_map(depth_a, pixels, "nearest")
+    nominal, z_b = project(K, transform_points(np.asarray(T_a_to_b, np.float64),
+                                               lift(pixels, z_a, K)))
+    with np.errstate(invalid="ignore"):
+        inside = visible & (z_b > 0) & (nominal[:, 0] >= 0) & (nominal[:, 0] <= width - 1) & \
+            (nominal[:, 1] >= 0) & (nominal[:, 1] <= height - 1)
+        seen = sample_map(depth_b, nominal, "nearest")
+        owner = sample_map(instance_b.astype(np.float64), nominal, "nearest", fill=0)
+        hidden = (z_b > seen * (1.0 + config.occlusion_tolerance)) & (owner != instance_id)
+    keep = inside & ~hidden
+    if not keep.any():
+        return np.zeros(0)
+    t = np.linspace(0.0, 1.0, samples)
+    along = start[keep, None] + t[None, :, None] * (end[keep] - start[keep])[:, None]
+    distance, _ = cKDTree(target).query(along.reshape(-1, 2))
+    return distance.reshape(-1, samples).min(1)
+
+
+def mask_moving_instances(instance_ids: np.ndarray, instance0: np.ndarray, depth0: np.ndarray,
+                          instance1: np.ndarray, depth1: np.ndarray, K: np.ndarray,
+                          T_0to1: np.ndarray, baseline: float,
+                          config: MovingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The mask test (module docstring) of each id of ``instance_ids``: ``(H, W)`` tracker masks
+    and depth maps of both images, ``X_cam1 = T_0to1 X_cam0``.
+
+    Returns:
+        ``(I,)`` residual in pixels (the mean of both directions' ``mask_percentile``; NaN:
+        fewer than ``min_points`` co-visible pixels with depth in a direction) and ``(I,)``
+        bool moving (residual above ``config.mask_px``).
+    """
+    if config.mask_px is None:
+        raise ValueError("mask_moving_instances needs MovingConfig.mask_px")
+    T_0to1 = np.asarray(T_0to1, np.float64)
+    T_1to0 = np.linalg.inv(T_0to1)
+    residual = np.full(len(instance_ids), np.nan)
+    for k, instance_id in enumerate(np.asarray(instance_ids).tolist()):
+        directions = [mask_residuals(instance_id, instance0, depth0, instance1, depth1, K,
+                                     T_0to1, baseline, config),
+                      mask_residuals(instance_id, instance1, depth1, instance0, depth0, K,
+                                     T_1to0, baseline, config)]
+        if min(len(d) for d in directions) >= config.min_points:
+            residual[k] = 0.5 * sum(float(np.percentile(d, config.mask_percentile))
+                                    for d in directions)
+    with np.errstate(invalid="ignore"):
+        moving = residual > config.mask_px
     return residual, moving

@@ -39,7 +39,7 @@ import numpy as np
 from dg_plugin.depth import SGBMDepth, warp_depth_left_to_right
 from dg_plugin.io import TEMP_SUFFIX, atomic_open
 from dg_plugin.labels.moving import MovingConfig, detect_moving_instances, \
-    epipolar_moving_instances
+    epipolar_moving_instances, mask_moving_instances
 from dg_plugin.labels.pairs import Pair
 from dg_plugin.labels.projection import INTERPOLATIONS, exclude_keypoints, project_labels, \
     sample_map
@@ -64,6 +64,7 @@ NPZ_KEYS = (
     "index0", "index1", "pair_kind", "depth_source",  # frame indices, "temporal"/"stereo"
     "instance_ids", "instance_chamfer", "instance_moving", "instance_undecided",  # (I,)
     "instance_epipolar",  # (I,) float64 median epipolar residual, px (NaN: not tested)
+    "instance_mask",  # (I,) float64 mask-test residual, px (NaN: not tested)
     "label_config",  # () str, JSON of the LabelConfig
 )
 
@@ -216,7 +217,7 @@ def compute_pair_labels(seq: Any, pair: Pair, features_fn: FeaturesFn,
     moving0, moving1 = np.zeros(len(kp0), bool), np.zeros(len(kp1), bool)
     ids = np.zeros(0, np.int64)
     chamfer, instance_moving, undecided = np.zeros(0), np.zeros(0, bool), np.zeros(0, bool)
-    epipolar = np.zeros(0)
+    epipolar, mask = np.zeros(0), np.zeros(0)
     if not stereo and t1 != t0 and instance_map0 is not None and instance_map1 is not None:
         result = detect_moving_instances(np.asarray(instance_map0), depth0, pose0,
                                          np.asarray(instance_map1), depth1, pose1, K,
@@ -229,6 +230,14 @@ def compute_pair_labels(seq: Any, pair: Pair, features_fn: FeaturesFn,
             epipolar[tested], found = epipolar_moving_instances(
                 ids[tested], kp0, feats0["descriptors"], instance0, kp1, feats1["descriptors"],
                 instance1, depth0, K, T_0to1, baseline, config.moving)
+            instance_moving[tested[found]] = True
+            undecided[tested[found]] = False
+        mask = np.full(len(ids), np.nan)
+        if config.moving.mask_px is not None and undecided.any():
+            tested = np.flatnonzero(undecided)
+            mask[tested], found = mask_moving_instances(
+                ids[tested], np.asarray(instance_map0), depth0, np.asarray(instance_map1),
+                depth1, K, T_0to1, baseline, config.moving)
             instance_moving[tested[found]] = True
             undecided[tested[found]] = False
         moving0, moving1 = np.isin(instance0, ids[instance_moving]), np.isin(
@@ -272,7 +281,7 @@ def compute_pair_labels(seq: Any, pair: Pair, features_fn: FeaturesFn,
         "depth_source": np.array(str(getattr(depth_source, "name", type(depth_source).__name__))),
         "instance_ids": ids, "instance_chamfer": chamfer,
         "instance_moving": instance_moving, "instance_undecided": undecided,
-        "instance_epipolar": epipolar,
+        "instance_epipolar": epipolar, "instance_mask": mask,
         "label_config": np.array(json.dumps(asdict(config), sort_keys=True)),
     }
 
