@@ -51,9 +51,11 @@ def street_test_pairs(overrides: Sequence[str]) -> list[tuple[Any, Any, Path]]:
     return out
 
 
-def image_motion(seq: Any, pair: Any, keypoints: np.ndarray, instance: np.ndarray) -> np.ndarray:
-    """``(N,)`` pixels between a keypoint's static and true landing points in image 1 (NaN on
-    static keypoints or without depth)."""
+def true_landing(seq: Any, pair: Any, keypoints: np.ndarray,
+                 instance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(N, 2)`` where each keypoint's 3D point (renderer depth) lands in image 1 if static, and
+    ``(N, 2)`` where its instance's true motion takes it (NaN on static keypoints or without
+    depth)."""
     from dg_plugin.labels.projection import lift, project, sample_map, transform_points
 
     frame0, frame1 = seq.frame(pair.index0), seq.frame(pair.index1)
@@ -64,7 +66,7 @@ def image_motion(seq: Any, pair: Any, keypoints: np.ndarray, instance: np.ndarra
                              lift(keypoints.astype(np.float64), z, K))
     to_cam1 = np.linalg.inv(np.asarray(frame1.T_world_cam, np.float64))
     static, _ = project(K, transform_points(to_cam1, world))
-    motion = np.full(len(keypoints), np.nan)
+    moved = np.full((len(keypoints), 2), np.nan)
     poses0, poses1 = frame0.instance_poses, frame1.instance_poses
     for key in np.unique(instance[instance > 0]).tolist():
         if key not in poses0 or key not in poses1:
@@ -72,9 +74,41 @@ def image_motion(seq: Any, pair: Any, keypoints: np.ndarray, instance: np.ndarra
         rows = np.flatnonzero(instance == key)
         move = np.asarray(poses1[key], np.float64) @ np.linalg.inv(np.asarray(poses0[key],
                                                                               np.float64))
-        moved, _ = project(K, transform_points(to_cam1, transform_points(move, world[rows])))
-        motion[rows] = np.linalg.norm(moved - static[rows], axis=1)
-    return motion
+        moved[rows], _ = project(K, transform_points(to_cam1, transform_points(move, world[rows])))
+    return static, moved
+
+
+def image_motion(seq: Any, pair: Any, keypoints: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    """``(N,)`` pixels between a keypoint's static and true landing points in image 1 (NaN on
+    static keypoints or without depth)."""
+    static, moved = true_landing(seq, pair, keypoints, instance)
+    return np.linalg.norm(moved - static, axis=1)
+
+
+def epipolar_motion(seq: Any, pair: Any, keypoints: np.ndarray,
+                    instance: np.ndarray) -> np.ndarray:
+    """``(N,)`` pixels between a keypoint's true landing point in image 1 and its epipolar line
+    (true camera poses; kornia's distance): the part of its motion that an epipolar test can
+    see. NaN on static keypoints or without depth."""
+    import torch
+    from kornia.geometry.epipolar import fundamental_from_essential, \
+        left_to_right_epipolar_distance
+    from kornia.geometry.epipolar import essential_from_Rt
+
+    _, moved = true_landing(seq, pair, keypoints, instance)
+    frame0, frame1 = seq.frame(pair.index0), seq.frame(pair.index1)
+    T_0to1 = np.linalg.inv(np.asarray(frame1.T_world_cam, np.float64)) @ \
+        np.asarray(frame0.T_world_cam, np.float64)
+    K = torch.from_numpy(np.asarray(seq.K, np.float64))[None]
+    R0, t0 = torch.eye(3, dtype=torch.float64)[None], torch.zeros(1, 3, 1, dtype=torch.float64)
+    T = torch.from_numpy(T_0to1)
+    essential = essential_from_Rt(R0, t0, T[None, :3, :3], T[None, :3, 3:])
+    fundamental = fundamental_from_essential(essential, K, K)
+    distance = left_to_right_epipolar_distance(
+        torch.from_numpy(keypoints.astype(np.float64))[None],
+        torch.from_numpy(np.nan_to_num(moved))[None], fundamental)[0].numpy()
+    distance[~np.isfinite(moved).all(1)] = np.nan
+    return distance
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -88,6 +122,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--matchers", default="dynamicglue-disk,lightglue-disk")
     parser.add_argument("--arg", action="append", default=[], help="extra Hydra override")
     parser.add_argument("--max-pairs", type=int, default=None, help="first pairs only (a quick look)")
+    parser.add_argument("--by", choices=("motion", "epipolar"), default="motion",
+                        help="bin by the image motion, or by its distance to the epipolar line")
     args = parser.parse_args(argv)
     names = args.matchers.split(",")
     matchers = {name: load_matcher(name).eval() for name in names}
@@ -101,7 +137,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             continue
         with np.load(path) as arrays:
             instance = arrays["instance0"]
-        motion = image_motion(seq, pair, data["keypoints0"].numpy(), instance)
+        measure = image_motion if args.by == "motion" else epipolar_motion
+        motion = measure(seq, pair, data["keypoints0"].numpy(), instance)
         motions.append(motion[moving])
         batch = collate_pairs([data])
         for name, matcher in matchers.items():
@@ -109,7 +146,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             matched[name].append(pred["matches0"].reshape(-1).numpy()[moving] > -1)
     motion = np.concatenate(motions)
     known = np.isfinite(motion)
-    lines = ["| image motion (px) | moving keypoints | " + " | ".join(
+    label = "image motion (px)" if args.by == "motion" else "distance to the epipolar line (px)"
+    lines = [f"| {label} | moving keypoints | " + " | ".join(
         f"{n} K_mov (%)" for n in names) + " |", "|---|---:|" + "---:|" * len(names)]
     result: dict[str, Any] = {}
     for lo, hi in zip(BINS[:-1], BINS[1:]):
