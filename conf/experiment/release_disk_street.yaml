@@ -12,11 +12,14 @@ task_name: release
 tags: [release, disk, street]
 
 data:
-  num_train_sequences: 5           # the DISK street set of the zoo (experiment=zoo_street_disk)
+  num_train_sequences: 20          # all of data=street's training sequences (1120 pairs)
+  num_val_sequences: 4             # 224 pairs: 56 left the best step to noise (AUC@20 swung 0.875-0.928)
   moving:
     epipolar_px: 5.0               # the epipolar test of instances the Chamfer test leaves undecided
                                    # (dg_plugin.labels.moving): 2.4x the moving keypoints labelled
                                    # non-matchable in the training split, flag precision 0.98 (docs/street.md)
+    mask_px: 2.0                   # the mask test of instances still undecided: +572 moving keypoints
+                                   # labelled on 5 training sequences at precision 0.985 (docs/street.md)
 
 model:
   matcher_conf:
@@ -27,8 +30,8 @@ model:
 
 trainer:
   max_epochs: -1
-  max_steps: 800                   # ~23 epochs of 35 steps
-  check_val_every_n_epoch: 2
+  max_steps: 1400                  # 10 epochs of 140 steps
+  check_val_every_n_epoch: 1
 
 hydra:
   run:
