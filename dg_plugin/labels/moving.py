@@ -160,22 +160,34 @@ def covisible_points(points: np.ndarray, instance_id: int, T_world_cam_other: np
     return inside
 
 
-def instance_cloud(instance: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
-                   instance_id: int, config: MovingConfig) -> np.ndarray:
-    """World points ``(P, 3)`` of one instance from its (eroded) mask and the depth map."""
+def _mask_pixels(instance: np.ndarray, instance_id: int, erosion_px: int) -> np.ndarray:
+    """``(P, 2)`` (x, y) pixels of one instance's mask, eroded by ``erosion_px``, row-major."""
     import cv2
 
     mask = (instance == instance_id).astype(np.uint8)
-    if config.erosion_px > 0:
-        kernel = np.ones((2 * config.erosion_px + 1,) * 2, np.uint8)
-        mask = cv2.erode(mask, kernel)
-    rows, cols = np.nonzero(mask & np.isfinite(depth))
-    if len(rows) > config.max_points:
-        keep = np.linspace(0, len(rows) - 1, config.max_points).round().astype(np.int64)
-        rows, cols = rows[keep], cols[keep]
-    pixels = np.stack([cols, rows], 1).astype(np.float64)
-    points = lift(pixels, depth[rows, cols], K)
-    return transform_points(T_world_cam, points)
+    if erosion_px > 0:
+        mask = cv2.erode(mask, np.ones((2 * erosion_px + 1,) * 2, np.uint8))
+    rows, cols = np.nonzero(mask)
+    return np.stack([cols, rows], 1).astype(np.float64)
+
+
+def _pixels_with_depth(instance: np.ndarray, depth: np.ndarray, instance_id: int,
+                       config: MovingConfig) -> np.ndarray:
+    """The eroded mask's pixels with depth, subsampled evenly to ``config.max_points``."""
+    pixels = _mask_pixels(instance, instance_id, config.erosion_px)
+    pixels = pixels[np.isfinite(depth[pixels[:, 1].astype(np.int64),
+                                      pixels[:, 0].astype(np.int64)])]
+    if len(pixels) > config.max_points:
+        pixels = pixels[np.linspace(0, len(pixels) - 1, config.max_points).round().astype(int)]
+    return pixels
+
+
+def instance_cloud(instance: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+                   instance_id: int, config: MovingConfig) -> np.ndarray:
+    """World points ``(P, 3)`` of one instance from its (eroded) mask and the depth map."""
+    pixels = _pixels_with_depth(instance, depth, instance_id, config)
+    rows, cols = pixels[:, 1].astype(np.int64), pixels[:, 0].astype(np.int64)
+    return transform_points(T_world_cam, lift(pixels, depth[rows, cols], K))
 
 
 @dataclass
@@ -339,16 +351,6 @@ def epipolar_moving_instances(instance_ids: np.ndarray, keypoints0: np.ndarray,
     return residual, moving
 
 
-def _mask_pixels(instance: np.ndarray, instance_id: int, erosion_px: int) -> np.ndarray:
-    """``(P, 2)`` (x, y) pixels of one instance's mask, eroded by ``erosion_px``."""
-    import cv2
-
-    mask = (instance == instance_id).astype(np.uint8)
-    if erosion_px > 0:
-        mask = cv2.erode(mask, np.ones((2 * erosion_px + 1,) * 2, np.uint8))
-    rows, cols = np.nonzero(mask)
-    return np.stack([cols, rows], 1).astype(np.float64)
-
 
 def mask_residuals(instance_id: int, instance_a: np.ndarray, depth_a: np.ndarray,
                    instance_b: np.ndarray, depth_b: np.ndarray, K: np.ndarray,
@@ -358,14 +360,10 @@ def mask_residuals(instance_id: int, instance_a: np.ndarray, depth_a: np.ndarray
     image a (:func:`static_segments`, pixels with depth only) and its mask in image b; only the
     pixels whose segment is in view of image b and not hidden there by something nearer."""
     height, width = instance_b.shape
-    pixels = _mask_pixels(instance_a, instance_id, config.erosion_px)
-    pixels = pixels[np.isfinite(depth_a[pixels[:, 1].astype(np.int64),
-                                        pixels[:, 0].astype(np.int64)])]
+    pixels = _pixels_with_depth(instance_a, depth_a, instance_id, config)
     target = _mask_pixels(instance_b, instance_id, 0)
     if len(pixels) == 0 or len(target) == 0:
         return np.zeros(0)
-    if len(pixels) > config.max_points:
-        pixels = pixels[np.linspace(0, len(pixels) - 1, config.max_points).round().astype(int)]
     start, end, visible = static_segments(pixels, depth_a, K, T_a_to_b, baseline,
                                           config.epipolar_disparity_px)
     # Co-visibility at the measured depth: inside image b and not behind a nearer pixel of
