@@ -30,7 +30,9 @@ model:
 
 trainer:
   max_epochs: -1
-  max_steps: 1400                  # 10 epochs of 140 steps
+  max_steps: 700                   # 5 epochs of 140 steps: the first run went to 1400 and no validation
+                                   # after step 559 (the best) beat it; 700 steps reproduce that checkpoint
+                                   # bit for bit (docs/models.md)
   check_val_every_n_epoch: 1
 
 hydra:
