@@ -46,7 +46,8 @@ instance is moving when the mean of the two directions' ``mask_percentile`` exce
 ``mask_px``. A static object's segments fall inside its own mask (90th percentile at most
 0.42 px for 90% of the static keypoints' instances); a motion shows at the mask's leading and
 trailing edges, hence a high percentile. Measured on the release data (``docs/street.md``): at
-the 90th percentile and 2 px, instance flag precision 0.985 on the training split.
+the 90th percentile and 2 px, 572 more moving keypoints flagged on 5 training sequences, 9 of
+them wrongly; with all three tests, keypoint flag precision 0.977 on the 20 training sequences.
 """
 
 from __future__ import annotations
