@@ -342,13 +342,9 @@ def test_train_roots_add_photographs_to_the_train_split_only(tmp_path):
                              train_roots=[str(tmp_path / "missing")]).photos()
 
 
-def test_fetch_photos_picks_the_listed_photographs_and_the_largest_plasma_file(tmp_path):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(
-        "fetch_photos", Path(__file__).parents[1] / "tools" / "fetch_photos.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+def test_fetch_photos_picks_the_listed_photographs_and_the_largest_plasma_file(tmp_path,
+                                                                            load_tool):
+    tool = load_tool("fetch_photos")
     mate = tmp_path / "usr/share/backgrounds/mate/nature"
     mate.mkdir(parents=True)
     for name in tool.MATE + ("Storm",):

@@ -2,23 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture()
-def tool():
-    spec = importlib.util.spec_from_file_location("kmov_by_motion",
-                                                  ROOT / "tools" / "kmov_by_motion.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def tool(load_tool):
+    return load_tool("kmov_by_motion")
 
 
 def _translation(x: float, y: float, z: float) -> np.ndarray:

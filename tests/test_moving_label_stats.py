@@ -2,22 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture()
-def tool():
-    spec = importlib.util.spec_from_file_location("moving_label_stats",
-                                                  ROOT / "tools" / "moving_label_stats.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def tool(load_tool):
+    return load_tool("moving_label_stats")
 
 
 def test_pair_counts_by_hand(tool):

@@ -2,22 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture()
-def tool():
-    spec = importlib.util.spec_from_file_location("train_release",
-                                                  ROOT / "tools" / "train_release.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def tool(load_tool):
+    return load_tool("train_release")
 
 
 def test_stages_chain_resume_and_skip(tool, tmp_path, monkeypatch):

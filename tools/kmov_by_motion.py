@@ -91,9 +91,8 @@ def epipolar_motion(seq: Any, pair: Any, keypoints: np.ndarray,
     (true camera poses; kornia's distance): the part of its motion that an epipolar test can
     see. NaN on static keypoints or without depth."""
     import torch
-    from kornia.geometry.epipolar import fundamental_from_essential, \
+    from kornia.geometry.epipolar import essential_from_Rt, fundamental_from_essential, \
         left_to_right_epipolar_distance
-    from kornia.geometry.epipolar import essential_from_Rt
 
     _, moved = true_landing(seq, pair, keypoints, instance)
     frame0, frame1 = seq.frame(pair.index0), seq.frame(pair.index1)

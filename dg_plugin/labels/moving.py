@@ -352,7 +352,6 @@ def epipolar_moving_instances(instance_ids: np.ndarray, keypoints0: np.ndarray,
     return residual, moving
 
 
-
 def mask_residuals(instance_id: int, instance_a: np.ndarray, depth_a: np.ndarray,
                    instance_b: np.ndarray, depth_b: np.ndarray, K: np.ndarray,
                    T_a_to_b: np.ndarray, baseline: float, config: MovingConfig,
@@ -360,25 +359,17 @@ def mask_residuals(instance_id: int, instance_a: np.ndarray, depth_a: np.ndarray
     """``(P,)`` pixels between the static-hypothesis segments of an instance's mask pixels of
     image a (:func:`static_segments`, pixels with depth only) and its mask in image b; only the
     pixels whose segment is in view of image b and not hidden there by something nearer."""
-    height, width = instance_b.shape
     pixels = _pixels_with_depth(instance_a, depth_a, instance_id, config)
     target = _mask_pixels(instance_b, instance_id, 0)
     if len(pixels) == 0 or len(target) == 0:
         return np.zeros(0)
     start, end, visible = static_segments(pixels, depth_a, K, T_a_to_b, baseline,
                                           config.epipolar_disparity_px)
-    # Co-visibility at the measured depth: inside image b and not behind a nearer pixel of
-    # another instance or of the static world there.
-    z_a = sample_map(depth_a, pixels, "nearest")
-    nominal, z_b = project(K, transform_points(np.asarray(T_a_to_b, np.float64),
-                                               lift(pixels, z_a, K)))
-    with np.errstate(invalid="ignore"):
-        inside = visible & (z_b > 0) & (nominal[:, 0] >= 0) & (nominal[:, 0] <= width - 1) & \
-            (nominal[:, 1] >= 0) & (nominal[:, 1] <= height - 1)
-        seen = sample_map(depth_b, nominal, "nearest")
-        owner = sample_map(instance_b.astype(np.float64), nominal, "nearest", fill=0)
-        hidden = (z_b > seen * (1.0 + config.occlusion_tolerance)) & (owner != instance_id)
-    keep = inside & ~hidden
+    # Co-visibility at the measured depth, as in the Chamfer test: camera a's frame plays the
+    # world, so camera b's pose in it is inv(T_a_to_b).
+    points = lift(pixels, sample_map(depth_a, pixels, "nearest"), K)
+    keep = visible & covisible_points(points, instance_id, np.linalg.inv(T_a_to_b), K, depth_b,
+                                      instance_b, config.occlusion_tolerance)
     if not keep.any():
         return np.zeros(0)
     t = np.linspace(0.0, 1.0, samples)
