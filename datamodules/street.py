@@ -39,11 +39,13 @@ from dg_plugin.features import extract, to_gray_uint8
 from dg_plugin.io import write_atomic
 from dg_plugin.labels import LabelConfig, MovingConfig, Pair, load_pair, make_pair_labels, \
     save_npz_atomic, stereo_pairs, temporal_pairs
+from dg_plugin.labels.projection import exclude_keypoints
 from dg_plugin.sim import StreetConfig, load_sequence, render_sequence, save_sequence
 
 log = logging.getLogger(__name__)
 
 SPLITS = ("train", "val", "test")
+TRAIN_MOVING_CHOICES = ("pipeline", "gt")  # StreetDataModule(train_moving=...)
 # Scene seeds of split s are seed + SPLIT_SEED_OFFSET[s] + i, disjoint while a split has fewer
 # than 100000 sequences.
 SPLIT_SEED_OFFSET = {"train": 0, "val": 100_000, "test": 200_000}
@@ -184,13 +186,18 @@ class SequenceLabels(NamedTuple):
 
 # Pairs ----------------------------------------------------------------------------------------
 
-def read_pair(path: str | Path, moving: str) -> dict[str, Any]:
+def read_pair(path: str | Path, moving: str, exclude_moving_gt: bool = False
+              ) -> dict[str, Any]:
     """A label file as the per-pair dict of :mod:`dg_plugin.batching`, plus ``moving_gt0/1``.
 
     Args:
         path: the ``.npz``.
         moving: what ``moving0/1`` holds, ``"gt"`` or ``"pipeline"`` (see
             :func:`dg_plugin.labels.load_pair`).
+        exclude_moving_gt: also make the truly moving keypoints (``moving_gt0/1``)
+            non-matchable (-1) in ``gt_matches0/1`` and unlabel (-2) their former partners
+            (:func:`dg_plugin.labels.projection.exclude_keypoints`): the labels of
+            ``train_moving="gt"``.
 
     Raises:
         FileNotFoundError / ValueError: the file is missing or corrupt (the message names it).
@@ -210,6 +217,10 @@ def read_pair(path: str | Path, moving: str) -> dict[str, Any]:
                          f"({type(error).__name__}: {error}); delete it and the pairs.json next "
                          f"to it to label again") from error
     pair["moving_gt0"], pair["moving_gt1"] = moving_gt
+    if exclude_moving_gt:
+        gt0, gt1 = exclude_keypoints(pair["gt_matches0"].numpy(), pair["gt_matches1"].numpy(),
+                                     moving_gt[0].numpy(), moving_gt[1].numpy(), -1)
+        pair["gt_matches0"], pair["gt_matches1"] = torch.from_numpy(gt0), torch.from_numpy(gt1)
     pair["path"] = str(path)
     return pair
 
@@ -230,17 +241,20 @@ class StreetPairs(Dataset):
     Args:
         paths: the ``.npz`` files.
         moving: ``"pipeline"`` (training) or ``"gt"`` (evaluation) for ``moving0/1``.
+        exclude_moving_gt: see :func:`read_pair`.
     """
 
-    def __init__(self, paths: Sequence[str | Path], moving: str) -> None:
+    def __init__(self, paths: Sequence[str | Path], moving: str,
+                 exclude_moving_gt: bool = False) -> None:
         self.paths = [Path(p) for p in paths]
         self.moving = moving
+        self.exclude_moving_gt = exclude_moving_gt
 
     def __len__(self) -> int:
         return len(self.paths)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        return read_pair(self.paths[index], self.moving)
+        return read_pair(self.paths[index], self.moving, self.exclude_moving_gt)
 
 
 # Datamodule -----------------------------------------------------------------------------------
@@ -275,6 +289,11 @@ class StreetDataModule(PairDataModule):
         moving: fields of :class:`~dg_plugin.labels.MovingConfig` (the Chamfer test), e.g.
             ``{threshold: 5.0, percentile: null, covisible: false, max_depth: null}`` for the
             paper's test; unset fields keep their defaults.
+        train_moving: which moving keypoints the training labels refuse: ``"pipeline"`` (the
+            label files as made, from the Chamfer / epipolar / mask tests) or ``"gt"`` (the
+            renderer's truth, as ``depth="gt"`` is for depth: ``moving0/1`` hold
+            ``moving_gt0/1`` and every truly moving keypoint is non-matchable). Applied when a
+            pair is read, so the label cache is the same for both.
     """
 
     def __init__(self, cache_dir: str, features: Mapping[str, Any] | None = None,
@@ -288,9 +307,13 @@ class StreetDataModule(PairDataModule):
                  interpolation: str = "nearest", label_workers: int = 0, batch_size: int = 8,
                  num_workers: int = 0, pin_memory: bool = False,
                  descriptor_dim: int | None = None,
-                 moving: Mapping[str, Any] | None = None) -> None:
+                 moving: Mapping[str, Any] | None = None,
+                 train_moving: str = "pipeline") -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)
+        if train_moving not in TRAIN_MOVING_CHOICES:
+            raise ValueError(f"train_moving must be one of {', '.join(TRAIN_MOVING_CHOICES)}, "
+                             f"got {train_moving!r}")
         if not 0.0 <= stereo_fraction <= 1.0:
             raise ValueError(f"stereo_fraction must be in [0, 1], got {stereo_fraction}")
         counts = {"train": num_train_sequences, "val": num_val_sequences,
@@ -415,7 +438,10 @@ class StreetDataModule(PairDataModule):
 
     def _dataset(self, split: str) -> StreetPairs:
         paths = label_paths(self._prepare_split(split))
-        return StreetPairs(paths, moving="pipeline" if split == "train" else "gt")
+        if split != "train":
+            return StreetPairs(paths, moving="gt")
+        truth = self.hparams.train_moving == "gt"
+        return StreetPairs(paths, moving="gt" if truth else "pipeline", exclude_moving_gt=truth)
 
     def raw_sequences(self, split: str, num_frames: int = 80,
                       grades: Sequence[str] = ("low", "medium", "high"),

@@ -246,3 +246,64 @@ def test_prepare_data_labels_only_the_splits_of_the_trainer_stage(monkeypatch, t
     assert prepared.count("train") == (2 if "train" in expected else 0)
     dm.prepare_data()  # a second call prepares nothing again
     assert len(prepared) == sum({"train": 2, "val": 1, "test": 1}[s] for s in expected)
+
+
+def _rewrite(source: Path, target: Path, **arrays) -> Path:
+    with np.load(source, allow_pickle=False) as data:
+        content = {key: data[key] for key in data.files}
+    content.update(arrays)
+    np.savez(target, **content)
+    return target
+
+
+def test_truth_labels_refuse_truly_moving_keypoints_and_unlabel_their_partners(prepared,
+                                                                               tmp_path):
+    source = prepared.data_train.paths[0]
+    with np.load(source, allow_pickle=False) as data:
+        n0, n1 = len(data["keypoints0"]), len(data["keypoints1"])
+    # Hand-set labels: 0<->0, 1<->1, 2<->2 matched, 3 of image 0 non-matchable, the rest ignored;
+    # truth: keypoint 0 of image 0 and keypoint 2 of image 1 moved.
+    gt0, gt1 = np.full(n0, -2), np.full(n1, -2)
+    gt0[:3] = gt1[:3] = np.arange(3)
+    gt0[3] = -1
+    moving_gt0, moving_gt1 = np.zeros(n0, bool), np.zeros(n1, bool)
+    moving_gt0[0] = moving_gt1[2] = True
+    pipeline0 = np.zeros(n0, bool)
+    pipeline0[3] = True  # what the tests flagged
+    path = _rewrite(source, tmp_path / source.name, gt_matches0=gt0, gt_matches1=gt1,
+                    moving_gt0=moving_gt0, moving_gt1=moving_gt1, moving0=pipeline0,
+                    moving1=np.zeros(n1, bool), has_moving_gt=np.array(True))
+
+    as_made = read_pair(path, moving="pipeline")
+    np.testing.assert_array_equal(as_made["gt_matches0"].numpy(), gt0)
+    np.testing.assert_array_equal(as_made["moving0"].numpy(), pipeline0)
+
+    truth = read_pair(path, moving="gt", exclude_moving_gt=True)
+    expected0, expected1 = gt0.copy(), gt1.copy()
+    expected0[0], expected1[0] = -1, -2  # moved: refused; its partner left without a label
+    expected1[2], expected0[2] = -1, -2
+    np.testing.assert_array_equal(truth["gt_matches0"].numpy(), expected0)
+    np.testing.assert_array_equal(truth["gt_matches1"].numpy(), expected1)
+    np.testing.assert_array_equal(truth["moving0"].numpy(), moving_gt0)
+    np.testing.assert_array_equal(truth["moving1"].numpy(), moving_gt1)
+
+
+def test_train_moving_gt_changes_the_training_split_only(prepared, cache_dir, monkeypatch):
+    monkeypatch.setattr(street, "make_pair_labels", _refuse)  # the same label cache
+    truth = StreetDataModule(cache_dir=str(cache_dir), **TINY, train_moving="gt")
+    truth.setup()
+    assert truth.data_train.paths == prepared.data_train.paths
+    for index in range(len(truth.data_train)):
+        pair = truth.data_train[index]
+        for side in "01":
+            moved = pair[f"moving_gt{side}"]
+            assert (pair[f"moving{side}"] == moved).all()
+            assert (pair[f"gt_matches{side}"][moved] == -1).all()
+            partners = pair[f"gt_matches{side}"][~moved]
+            other = pair[f"moving_gt{'1' if side == '0' else '0'}"]
+            assert not other[partners[partners >= 0]].any()
+    val_truth, val_made = truth.data_val[0], prepared.data_val[0]
+    for key in ("gt_matches0", "gt_matches1", "moving0", "moving1"):
+        assert (val_truth[key] == val_made[key]).all()
+    with pytest.raises(ValueError, match="train_moving must be one of pipeline, gt"):
+        StreetDataModule(cache_dir=str(cache_dir), **TINY, train_moving="truth")

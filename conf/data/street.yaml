@@ -34,6 +34,7 @@ moving:                         # the Chamfer test of moving instances (dg_plugi
   max_depth: 20.0               # undecided beyond this median depth, metres; null = any range
   epipolar_px: null             # epipolar test of undecided instances (their own keypoints), px; null = off (release recipe: 5)
   mask_px: null                 # mask test of instances still undecided (their tracker masks), px; null = off (release recipe: 2)
+train_moving: pipeline          # moving keypoints the training labels refuse: pipeline (the tests above) | gt (renderer truth)
 label_workers: 0                # processes for labelling (0 = in the main process)
 batch_size: 8                   # pairs per batch
 num_workers: 0                  # DataLoader worker processes
