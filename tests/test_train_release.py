@@ -48,3 +48,28 @@ def test_stages_chain_resume_and_skip(tool, tmp_path, monkeypatch):
     commands.clear()
     assert tool.main(["--log-dir", str(tmp_path), "--out", ""]) == best
     assert commands == []
+
+
+@pytest.mark.parametrize("flag, expected", [([], None), (["--filter-threshold", "0.3"], 0.3)])
+def test_export_stores_the_release_threshold(tool, tmp_path, flag, expected):
+    from dg_plugin import load_matcher
+    from dg_plugin.models.dynamicglue import shipped_folder
+
+    previous = tool.stage_dir(tmp_path, "1b_wallpapers") / "checkpoints"
+    previous.mkdir(parents=True)
+    (previous / "epoch_001.ckpt").write_bytes(b"stage 1b")  # not read: stage 2 is done
+    done = tool.stage_dir(tmp_path, "2_street")
+    done.mkdir(parents=True)
+    # load_matcher reads an exported folder as it reads a checkpoint: the shipped one stands in
+    (done / "done.json").write_text(json.dumps({"best_checkpoint": str(shipped_folder("disk"))}))
+    out = tmp_path / "exported"
+    tool.main(["--log-dir", str(tmp_path), "--stages", "2_street", "--out", str(out), *flag])
+    threshold = tool.RELEASE_FILTER_THRESHOLD if expected is None else expected
+    config = json.loads((out / "config.json").read_text())
+    assert config["matcher_conf"]["filter_threshold"] == threshold
+    assert load_matcher(out).matcher.filter_threshold == threshold
+
+
+def test_export_threshold_must_be_a_probability(tool, tmp_path):
+    with pytest.raises(SystemExit):
+        tool.main(["--log-dir", str(tmp_path), "--filter-threshold", "1.5"])

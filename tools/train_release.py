@@ -18,7 +18,9 @@ Stages (``conf/experiment/release_disk_*.yaml``), each in a fixed run folder und
 An interrupted stage resumes from its ``last.ckpt`` (``ckpt_path``); a finished stage
 (``done.json``) is skipped. The best checkpoint of the last stage is exported with
 :func:`dg_plugin.export.export_matcher` to ``--out`` (default: the shipped weights folder
-``dg_plugin/pretrained/dynamicglue-disk``, fp32). ``--stages`` picks stages.
+``dg_plugin/pretrained/dynamicglue-disk``, fp32), with the release's ``filter_threshold``
+(``--filter-threshold``, :data:`RELEASE_FILTER_THRESHOLD`; training validates at the model's
+0.1). ``--stages`` picks stages.
 """
 
 from __future__ import annotations
@@ -36,6 +38,10 @@ sys.path.insert(0, str(ROOT))  # eval.py's checkpoint rule, dg_plugin from a che
 STAGES = (("1_homography", "release_disk_homography"), ("1b_wallpapers", "release_disk_wallpapers"),
           ("2_street", "release_disk_street"))
 DEFAULT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-disk"
+# The operating point of the shipped weights, chosen on the validation splits only
+# (docs/models.md "Threshold"): the highest threshold of the grid whose street val AUC@20 stays
+# within 3 points of the authors' LightGlue's there (the AUC gate of the release issue).
+RELEASE_FILTER_THRESHOLD = 0.5
 
 
 def stage_dir(log_dir: Path, name: str) -> Path:
@@ -91,7 +97,11 @@ def main(argv: Sequence[str] | None = None) -> Path:
                         choices=[name for name, _ in STAGES])
     parser.add_argument("--out", default=str(DEFAULT_OUT),
                         help="exported folder of the final weights ('' = no export)")
+    parser.add_argument("--filter-threshold", type=float, default=RELEASE_FILTER_THRESHOLD,
+                        help="filter_threshold stored with the exported weights")
     args = parser.parse_args(argv)
+    if not 0.0 <= args.filter_threshold <= 1.0:
+        parser.error(f"--filter-threshold: {args.filter_threshold} is not a probability in [0, 1]")
     log_dir = Path(args.log_dir).resolve()
     best = None
     for name, experiment in STAGES:
@@ -103,9 +113,11 @@ def main(argv: Sequence[str] | None = None) -> Path:
             init_from = best_checkpoint(previous)
         best = run_stage(name, experiment, log_dir, args.overrides, init_from)
     if best is not None and args.out:
+        from dg_plugin import load_matcher
         from dg_plugin.export import export_matcher
 
-        out = export_matcher(str(best), args.out)
+        out = export_matcher(load_matcher(str(best), filter_threshold=args.filter_threshold),
+                             args.out)
         print(f"[release] exported {best} -> {out}", flush=True)
     return best
 

@@ -20,6 +20,9 @@ data:
                                    # non-matchable in the training split, flag precision 0.98 (docs/street.md)
     mask_px: 2.0                   # the mask test of instances still undecided: +572 moving keypoints
                                    # labelled on 5 training sequences at precision 0.985 (docs/street.md)
+  train_moving: gt                 # rendered data: refuse every truly moving keypoint (renderer truth), not
+                                   # only the 63% the tests above flag; val K_mov 31.9% -> 26.6% (v4, docs/models.md).
+                                   # The tests still make the labels of data without truth (tum4seasons, waymo)
 
 model:
   matcher_conf:

@@ -6,7 +6,8 @@ _target_: dg_plugin.lit_module.MatcherModule
 matcher: dynamicglue-disk       # zoo preset (dg_plugin.registry): dynamicglue with weights=disk
 matcher_conf:
   input_dim: ${data.descriptor_dim}  # must be the weights' 128: features=disk (trained on DISK)
-  filter_threshold: 0.1         # minimum assignment probability of a match
+  filter_threshold: 0.5         # minimum assignment probability of a match: the release's operating
+                                # point, chosen on the validation splits (docs/models.md "Threshold")
   fast_path: auto               # auto | pyg | fast | compiled (see model=dynamicglue)
 optimizer:
   _target_: torch.optim.Adam
