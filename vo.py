@@ -83,13 +83,19 @@ def build_matcher(cfg: DictConfig, name: str) -> tuple[Any, str | None]:
 
     A matcher with weights needs a checkpoint unless it was built with pretrained ``weights``
     (``model=lightglue_pretrained``) or ``allow_untrained`` (random weights, for smoke tests
-    only).
+    only). A checkpoint's stored ``matcher_conf`` wins over ``cfg.model.matcher_conf`` except
+    for keys given on the command line (``model.matcher_conf.filter_threshold=0.5``, as in
+    ``eval.py``) and ``matcher_overrides``, which win over both.
     """
     from dg_plugin.api import load_matcher
 
     ckpt = checkpoint_for(cfg, name)
     overrides = _plain(cfg.get("matcher_overrides"))
     if ckpt is not None:
+        from eval import _explicit_matcher_conf
+
+        # as in eval.py: model.matcher_conf.<key>=... on the command line beats the checkpoint's
+        overrides = {**_explicit_matcher_conf(cfg), **overrides}
         return load_matcher(ckpt, device=cfg.device, **overrides), ckpt
     conf = {**_plain(cfg.model.get("matcher_conf")), **overrides}
     matcher = load_matcher(str(cfg.model.matcher), device=cfg.device, **conf)

@@ -159,3 +159,24 @@ def test_max_frames_and_matcher_overrides(mnn_run, tmp_path):
     report = vo(cfg)
     assert {m["num_frames"] for m in report["sequences"].values()} == {3}
     assert len(read_tum(Path(cfg.paths.output_dir) / "trajectory_street_low.txt").poses) == 3
+
+
+def test_command_line_matcher_conf_beats_the_checkpoint_as_in_eval(tmp_path):
+    # Session 8: vo.py with a checkpoint ignored model.matcher_conf.filter_threshold=..., which
+    # eval.py applies, so a threshold sweep over both gave VO numbers of the stored threshold.
+    from vo import build_matcher
+
+    tiny = ROOT / "tests" / "fixtures" / "tiny_dynamicglue"  # an exported model
+    stored = json.loads((tiny / "config.json").read_text())["matcher_conf"]["filter_threshold"]
+    base = ["model=dynamicglue", f"ckpt_path={tiny}"]
+    matcher, ckpt = build_matcher(compose_vo(base, tmp_path / "a"), "dynamicglue")
+    assert ckpt is not None and matcher.matcher.filter_threshold == stored
+    matcher, _ = build_matcher(
+        compose_vo(base + ["model.matcher_conf.filter_threshold=0.77"], tmp_path / "b"),
+        "dynamicglue")
+    assert matcher.matcher.filter_threshold == 0.77 != stored
+    matcher, _ = build_matcher(  # matcher_overrides win over both
+        compose_vo(base + ["model.matcher_conf.filter_threshold=0.77",
+                           "matcher_overrides={filter_threshold: 0.66}"], tmp_path / "c"),
+        "dynamicglue")
+    assert matcher.matcher.filter_threshold == 0.66
