@@ -78,7 +78,7 @@ def resolve_checkpoint(ckpt_path: str | Path | None, model: str) -> Path | None:
                             f"model={model})")
 
 
-def _explicit_matcher_conf(cfg: DictConfig) -> dict[str, Any]:
+def explicit_matcher_conf(cfg: DictConfig) -> dict[str, Any]:
     """``model.matcher_conf.<key>=...`` given on the command line, with their composed values.
 
     They are applied on top of the checkpoint's stored config (inference settings such as
@@ -135,7 +135,7 @@ def load_module(cfg: DictConfig, ckpt_path: str | Path | None) -> L.LightningMod
                 f"model={name} is a learned matcher and eval.py got no weights for it: pass "
                 f"ckpt_path=<.ckpt | training run folder | training multirun folder> or "
                 f"ckpts.{name}=<checkpoint>; baselines such as model=mnn need none")
-    overrides = _explicit_matcher_conf(cfg)
+    overrides = explicit_matcher_conf(cfg)
     loaded = load_matcher(checkpoint, **overrides)
     expected = cfg.model.get("matcher")
     if expected is not None and loaded.name != expected:

@@ -92,10 +92,10 @@ def build_matcher(cfg: DictConfig, name: str) -> tuple[Any, str | None]:
     ckpt = checkpoint_for(cfg, name)
     overrides = _plain(cfg.get("matcher_overrides"))
     if ckpt is not None:
-        from eval import _explicit_matcher_conf
+        from eval import explicit_matcher_conf
 
         # as in eval.py: model.matcher_conf.<key>=... on the command line beats the checkpoint's
-        overrides = {**_explicit_matcher_conf(cfg), **overrides}
+        overrides = {**explicit_matcher_conf(cfg), **overrides}
         return load_matcher(ckpt, device=cfg.device, **overrides), ckpt
     conf = {**_plain(cfg.model.get("matcher_conf")), **overrides}
     matcher = load_matcher(str(cfg.model.matcher), device=cfg.device, **conf)

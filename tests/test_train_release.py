@@ -70,6 +70,22 @@ def test_export_stores_the_release_threshold(tool, tmp_path, flag, expected):
     assert load_matcher(out).matcher.filter_threshold == threshold
 
 
-def test_export_threshold_must_be_a_probability(tool, tmp_path):
+def test_export_threshold_must_be_a_probability(tool, tmp_path, monkeypatch):
+    def no_training(*args, **kwargs):
+        raise AssertionError("the bad threshold must be refused before any stage runs")
+
+    monkeypatch.setattr(tool.subprocess, "run", no_training)
     with pytest.raises(SystemExit):
         tool.main(["--log-dir", str(tmp_path), "--filter-threshold", "1.5"])
+
+
+def test_release_threshold_is_the_same_in_the_tool_the_weights_and_the_model_config(tool):
+    # three copies of one choice (docs/models.md "Threshold"): the export default, the shipped
+    # config.json, and model=dynamicglue_disk (whose key lets eval.py / vo.py override it)
+    from omegaconf import OmegaConf
+
+    from dg_plugin.models.dynamicglue import shipped_conf
+
+    model_conf = OmegaConf.load(tool.ROOT / "conf" / "model" / "dynamicglue_disk.yaml")
+    assert shipped_conf("disk")["filter_threshold"] == tool.RELEASE_FILTER_THRESHOLD
+    assert model_conf.matcher_conf.filter_threshold == tool.RELEASE_FILTER_THRESHOLD
