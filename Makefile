@@ -32,7 +32,7 @@ bench: setup
 # export into dg_plugin/pretrained/dynamicglue-disk. ARGS="trainer=gpu" on a GPU. First the
 # wallpaper photographs of stage 1b (apt-get download of two Debian packages; a setup step).
 release: setup
-	$(PY) tools/fetch_photos.py
+	$(PY) tools/fetch_photos.py --sets wallpapers
 	$(PY) tools/train_release.py $(ARGS)
 
 clean:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import shutil
+import subprocess
 from pathlib import Path
 
 import cv2
@@ -354,9 +355,52 @@ def test_fetch_photos_picks_the_listed_photographs_and_the_largest_plasma_file(t
         images.mkdir(parents=True)
         (images / "720x1440.jpg").write_bytes(b"small")
         (images / "5120x2880.png").write_bytes(b"the largest one")
-    found = tool.sources(tmp_path)
+    found = tool.wallpaper_sources(tmp_path)
     assert len(found) == len(tool.MATE) + len(tool.PLASMA) and "Storm.jpg" not in found
     assert found["EveningGlow.png"].name == "5120x2880.png"
     (mate / "Wood.jpg").unlink()
     with pytest.raises(FileNotFoundError, match="Wood"):
-        tool.sources(tmp_path)
+        tool.wallpaper_sources(tmp_path)
+
+
+def _fake_deb(folder, package, files):
+    """A real .deb (dpkg-deb --build) of ``package`` holding ``{path: bytes}``."""
+    tree = folder / f"tree_{package}"
+    (tree / "DEBIAN").mkdir(parents=True)
+    (tree / "DEBIAN" / "control").write_text(
+        f"Package: {package}\nVersion: 1.0\nArchitecture: all\nMaintainer: t <t@t>\n"
+        f"Description: test\n")
+    for path, data in files.items():
+        (tree / path).parent.mkdir(parents=True, exist_ok=True)
+        (tree / path).write_bytes(data)
+    subprocess.run(["dpkg-deb", "--build", str(tree), str(folder / f"{package}_1.0_all.deb")],
+                   check=True, capture_output=True)
+
+
+@pytest.mark.skipif(shutil.which("dpkg-deb") is None, reason="needs Debian's dpkg-deb")
+def test_fetch_photos_unpacks_a_set_from_deb_files_and_skips_it_when_complete(tmp_path,
+                                                                            load_tool):
+    tool = load_tool("fetch_photos")
+    debs = tmp_path / "debs"
+    debs.mkdir()
+    photos = {name: f"photo {name}".encode() for name in tool.LOMIRI}
+    first, last = tool.LOMIRI[:-1], tool.LOMIRI[-1:]
+    _fake_deb(debs, "lomiri-wallpapers-16.04",
+              {f"usr/share/backgrounds/{n}.jpg": photos[n] for n in first}
+              | {"usr/share/backgrounds/Bridge_by_Sander_Klootwijk.jpg": b"left out"})
+    _fake_deb(debs, "lomiri-wallpapers-20.04",
+              {f"usr/share/backgrounds/{n}.jpg": photos[n] for n in last})
+    root = tmp_path / "photos"
+    tool.main(["--root", str(root), "--sets", "lomiri", "--deb-dir", str(debs)])
+    out = root / "lomiri"
+    assert sorted(p.name for p in out.iterdir()) == sorted(f"{n}.jpg" for n in tool.LOMIRI)
+    assert all((out / f"{n}.jpg").read_bytes() == photos[n] for n in tool.LOMIRI)
+    assert not (root / "wallpapers").exists()          # only the asked set
+    (out / f"{first[0]}.jpg").write_bytes(b"kept")     # a complete set is not fetched again
+    tool.main(["--root", str(root), "--sets", "lomiri", "--deb-dir", str(tmp_path / "none")])
+    assert (out / f"{first[0]}.jpg").read_bytes() == b"kept"
+    (out / f"{first[0]}.jpg").unlink()                 # an incomplete one is, from its debs
+    with pytest.raises(FileNotFoundError, match="lomiri-wallpapers-16.04"):
+        tool.main(["--root", str(root), "--sets", "lomiri", "--deb-dir", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        tool.main(["--sets", "nature"])
