@@ -2,7 +2,7 @@
 
 ::
 
-    python tools/fetch_photos.py                      # every set -> .cache/photos/<set>/<name>.jpg|png
+    python tools/fetch_photos.py                      # every set -> .cache/photos/<set>/
     python tools/fetch_photos.py --sets wallpapers    # one set
     python tools/fetch_photos.py --root DIR --deb-dir DIR_WITH_DEBS   # offline, from .deb files
 
