@@ -49,6 +49,7 @@ _DATAMODULES: dict[str, Any] = {
     "folder": "datamodules.folder:FolderDataModule",
     "homography": "datamodules.homography:HomographyDataModule",
     "hpatches": "datamodules.hpatches:HPatchesDataModule",
+    "mixed": "datamodules.mixed:MixedDataModule",
 }
 _entry_points_loaded = False
 
