@@ -94,10 +94,13 @@ class MixedDataModule(LightningDataModule):
         secondary: the datamodule whose training split is interleaved.
         secondary_every: primary batches between two secondary batches (>= 1).
         seed: seed of the batch order (the primary's own shuffle is not used).
+        descriptor_dim: the descriptor size the models read (``data.descriptor_dim``); both
+            inner datamodules must give descriptors of this size. None = the primary's.
     """
 
     def __init__(self, primary: PairDataModule, secondary: PairDataModule,
-                 secondary_every: int = 4, seed: int = 0) -> None:
+                 secondary_every: int = 4, seed: int = 0,
+                 descriptor_dim: int | None = None) -> None:
         super().__init__()
         for name, value in (("primary", primary), ("secondary", secondary)):
             if not isinstance(value, PairDataModule):
@@ -105,6 +108,14 @@ class MixedDataModule(LightningDataModule):
                                 f"under datamodules/), got {type(value).__name__}")
         if int(secondary_every) < 1:
             raise ValueError(f"data.secondary_every must be >= 1, got {secondary_every}")
+        dims = {name: getattr(value.hparams, "descriptor_dim", None)
+                for name, value in (("primary", primary), ("secondary", secondary))}
+        self.descriptor_dim = dims["primary"] if descriptor_dim is None else int(descriptor_dim)
+        for name, dim in dims.items():
+            if dim is not None and int(dim) != self.descriptor_dim:
+                raise ValueError(f"data.{name} gives {dim}-d descriptors but data.descriptor_dim "
+                                 f"is {self.descriptor_dim}: both datamodules must use the "
+                                 f"same features")
         self.primary, self.secondary = primary, secondary
         self.secondary_every, self.seed = int(secondary_every), int(seed)
 

@@ -56,6 +56,11 @@ def test_bad_arguments_are_named():
         MixedDataModule(points, object())
     with pytest.raises(ValueError, match="data.secondary_every must be >= 1"):
         MixedDataModule(points, points, secondary_every=0)
+    other = PointsDataModule(num_train=4, num_val=2, num_test=2, num_points=20,
+                             descriptor_dim=64)
+    with pytest.raises(ValueError, match="data.secondary gives 64-d descriptors but "
+                                         "data.descriptor_dim is 256"):
+        MixedDataModule(points, other)
 
 
 def test_batches_come_whole_from_each_datamodule():
@@ -100,3 +105,4 @@ def test_the_config_composes_street_with_photographs(tmp_path):
     assert isinstance(datamodule.secondary, HomographyDataModule)
     assert datamodule.primary.hparams.num_train_sequences == 3
     assert datamodule.secondary.hparams.num_train_pairs == 45
+    assert cfg.model.matcher_conf.input_dim == datamodule.descriptor_dim == 128

@@ -12,3 +12,4 @@ defaults:
 _target_: datamodules.mixed.MixedDataModule
 secondary_every: 4              # primary batches between two secondary batches (>= 1)
 seed: 0                         # seed of the batch order (per epoch; resumable)
+descriptor_dim: ${data.primary.descriptor_dim}  # what the models read; both inner ones must agree
