@@ -69,3 +69,11 @@ def test_bad_shapes_and_thresholds_are_named(tool):
         tool.main(["--thresholds", "0.1,x"])
     with pytest.raises(SystemExit):
         tool.main(["--data", "test"])
+
+
+def test_table_uses_tune_thresholds_columns(tool):
+    text = tool.table("homography", {(0.1, 0.5): {"h_auc@3": 0.4321, "h_auc@5": 0.5,
+                                                  "precision": 0.9, "num_matches": 12.0,
+                                                  "num_correct": 10.0}})
+    assert text.splitlines()[0] == "| t | m | H-AUC@3 | H-AUC@5 | P | matches | correct |"
+    assert text.splitlines()[2] == "| 0.1 | 0.5 | 43.21 | 50.00 | 90.00 | 12 | 10 |"

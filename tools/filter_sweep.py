@@ -37,16 +37,6 @@ sys.path.insert(0, str(ROOT))  # eval.py's model loading, dg_plugin from a check
 
 STREET_VALIDATION = ("data.num_val_sequences=4", "data.moving.epipolar_px=5.0",
                      "data.moving.mask_px=2.0")
-COLUMNS = {  # column -> (metric key, scale)
-    "street": [("AUC@5", "auc@5", 100), ("AUC@20", "auc@20", 100), ("P", "precision", 100),
-               ("MS", "matching_score", 100), ("M_mov", "m_mov", 100), ("K_mov", "k_mov", 100),
-               ("matches", "num_matches", 1)],
-    "homography": [("H-AUC@3", "h_auc@3", 100), ("H-AUC@5", "h_auc@5", 100),
-                   ("P", "precision", 100), ("matches", "num_matches", 1),
-                   ("correct", "num_correct", 1)],
-}
-
-
 def filter_matches(log_assignment: Tensor, matchability0: Tensor, matchability1: Tensor,
                    threshold: float, matchability_threshold: float = 0.0) -> Tensor:
     """``matches0 (N,)`` of one pair: mutual maxima of ``P`` above ``threshold`` (the model's own
@@ -119,16 +109,14 @@ def score(cached: Iterable[tuple[dict[str, Any], list[Tensor], list[Tensor], lis
 
 
 def table(data: str, rows: dict[tuple[float, float], dict[str, float]]) -> str:
+    """Markdown, one row per ``(t, m)``, the columns of ``tools/tune_threshold.py``."""
+    from tools.tune_threshold import COLUMNS, metric_cells
+
     columns = COLUMNS[data]
     lines = [f"| t | m | {' | '.join(name for name, _, _ in columns)} |",
              "|---:|---:|" + "---:|" * len(columns)]
     for (threshold, matchability), metrics in rows.items():
-        cells = []
-        for _, key, scale in columns:
-            value = metrics.get(key)
-            cells.append("-" if value is None else
-                         (f"{value * scale:.2f}" if scale != 1 else f"{value:.0f}"))
-        lines.append(f"| {threshold:g} | {matchability:g} | {' | '.join(cells)} |")
+        lines.append(f"| {threshold:g} | {matchability:g} | {metric_cells(data, metrics)} |")
     return "\n".join(lines)
 
 
@@ -148,7 +136,7 @@ def _probabilities(text: str, option: str, parser: argparse.ArgumentParser) -> l
 def main(argv: Sequence[str] | None = None) -> dict[tuple[float, float], dict[str, float]]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="dynamicglue_disk")
-    parser.add_argument("--data", default="street", choices=sorted(COLUMNS))
+    parser.add_argument("--data", default="street", choices=("homography", "street"))
     parser.add_argument("--features", default="disk")
     parser.add_argument("--thresholds", default="0.1,0.2,0.3,0.5",
                         help="P thresholds t (comma-separated)")

@@ -54,17 +54,22 @@ def validate(overrides: Sequence[str]) -> dict[str, float]:
     return {k: float(v) for k, v in metrics.metrics["val"].items()}
 
 
+def metric_cells(data: str, metrics: dict[str, float]) -> str:
+    """The :data:`COLUMNS` of ``data`` as markdown cells (percentages to 2 decimals, counts)."""
+    cells = []
+    for _, key, scale in COLUMNS[data]:
+        value = metrics.get(key)
+        cells.append("-" if value is None else
+                     (f"{value * scale:.2f}" if scale != 1 else f"{value:.0f}"))
+    return " | ".join(cells)
+
+
 def table(data: str, rows: dict[float, dict[str, float]]) -> str:
     columns = COLUMNS[data]
     lines = [f"| threshold | {' | '.join(name for name, _, _ in columns)} |",
              "|---:|" + "---:|" * len(columns)]
     for threshold, metrics in rows.items():
-        cells = []
-        for _, key, scale in columns:
-            value = metrics.get(key)
-            cells.append("-" if value is None else
-                         (f"{value * scale:.2f}" if scale != 1 else f"{value:.0f}"))
-        lines.append(f"| {threshold:g} | {' | '.join(cells)} |")
+        lines.append(f"| {threshold:g} | {metric_cells(data, metrics)} |")
     return "\n".join(lines)
 
 
