@@ -49,3 +49,15 @@ def test_no_matches_and_bad_inputs(tool):
     with pytest.raises(ValueError, match="indexes keypoint 3 of image 1, which has 1"):
         tool.error_breakdown(np.zeros((1, 2)), np.zeros((1, 2)), np.array([3]), np.eye(3),
                              (10, 10))
+
+
+def test_warp_in_view_by_hand(tool):
+    """A 10 px shift right into a 100 x 80 image 1: x = 85 lands at 95 (in), x = 95 at 105
+    (out), y = -1 is out; a point behind the horizon is out and at infinity."""
+    H = np.array([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])
+    warped, inside = tool.warp_in_view(np.array([[85.0, 5], [95, 5], [20, -1]]), H, (100, 80))
+    np.testing.assert_allclose(warped, [[95, 5], [105, 5], [30, -1]])
+    assert inside.tolist() == [True, False, False]
+    horizon = np.array([[1.0, 0, 0], [0, 1, 0], [-0.02, 0, 1]])
+    warped, inside = tool.warp_in_view(np.array([[60.0, 10]]), horizon, (100, 80))
+    assert not inside[0] and np.isinf(warped).all()

@@ -5,6 +5,7 @@
     python tools/match_errors.py                # dynamicglue_disk vs lightglue_pretrained
     python tools/match_errors.py --models dynamicglue_disk,mnn --split val
     python tools/match_errors.py --arg model.matcher_conf.filter_threshold=0.1
+    python tools/match_errors.py --overlap      # out-of-view keypoints: training vs test pairs
 
 For every match of the homography pairs (``data=homography features=disk``, eval.py's model
 loading), the transfer error is the distance between the true warp ``H_0to1 x0`` and the
@@ -37,6 +38,21 @@ FIELDS = ("matches", "correct", "wrong", "near_miss", "middle", "gross", "out_of
           "no_partner")
 
 
+def warp_in_view(keypoints0: np.ndarray, H_0to1: np.ndarray, image_size1: Sequence[float]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """``(N, 2)`` true positions of ``keypoints0`` in image 1 (inf behind the horizon) and
+    ``(N,)`` whether each lies inside ``[0, W) x [0, H)`` of image 1."""
+    from dg_plugin.homography import warp_points
+
+    warped, valid = warp_points(np.asarray(H_0to1, np.float64), keypoints0)
+    warped = np.where(valid[:, None], warped, np.inf)  # behind the horizon: no partner
+    width, height = float(image_size1[0]), float(image_size1[1])
+    with np.errstate(invalid="ignore"):
+        inside = (valid & (warped[:, 0] >= 0) & (warped[:, 0] < width) & (warped[:, 1] >= 0)
+                  & (warped[:, 1] < height))
+    return warped, inside
+
+
 def error_breakdown(keypoints0: np.ndarray, keypoints1: np.ndarray, matches0: np.ndarray,
                     H_0to1: np.ndarray, image_size1: Sequence[float]) -> dict[str, int]:
     """Counts of one pair's matches (:data:`FIELDS`).
@@ -52,8 +68,6 @@ def error_breakdown(keypoints0: np.ndarray, keypoints1: np.ndarray, matches0: np
         ``near_miss`` (3-10 px), ``middle`` (10-30 px), ``gross`` (>= 30 px); and by cause,
         ``out_of_view`` and ``no_partner`` (in view, no keypoint of image 1 within 3 px).
     """
-    from dg_plugin.homography import warp_points
-
     keypoints0 = np.asarray(keypoints0, np.float64).reshape(-1, 2)
     keypoints1 = np.asarray(keypoints1, np.float64).reshape(-1, 2)
     matches0 = np.asarray(matches0).reshape(-1)
@@ -68,17 +82,13 @@ def error_breakdown(keypoints0: np.ndarray, keypoints1: np.ndarray, matches0: np
     counts["matches"] = int(matched.size)
     if not matched.size:
         return counts
-    warped, valid = warp_points(np.asarray(H_0to1, np.float64), keypoints0[matched])
-    warped = np.where(valid[:, None], warped, np.inf)  # behind the horizon: no partner, wrong
+    warped, inside = warp_in_view(keypoints0[matched], H_0to1, image_size1)
     with np.errstate(invalid="ignore"):
         error = np.nan_to_num(np.linalg.norm(warped - keypoints1[matches0[matched]], axis=1),
                               nan=np.inf)
         nearest = np.nan_to_num(np.linalg.norm(warped[:, None] - keypoints1[None], axis=2)
                                 .min(axis=1, initial=np.inf), nan=np.inf)
     wrong = error >= ERROR_BINS[0]
-    width, height = float(image_size1[0]), float(image_size1[1])
-    inside = (valid & (warped[:, 0] >= 0) & (warped[:, 0] < width) & (warped[:, 1] >= 0)
-              & (warped[:, 1] < height))
     counts.update(
         correct=int((~wrong).sum()), wrong=int(wrong.sum()),
         near_miss=int((wrong & (error < ERROR_BINS[1])).sum()),
@@ -118,6 +128,29 @@ def split_breakdown(overrides: Sequence[str], split: str) -> dict[str, int]:
     return total
 
 
+def out_of_view_shares(overrides: Sequence[str], split: str, max_pairs: int = 150
+                       ) -> np.ndarray:
+    """Per pair of a homography split (at most ``max_pairs``, evenly spaced): the share of
+    image 0's keypoints whose true position lies outside image 1 (no partner at all)."""
+    import hydra
+
+    from train import compose_config
+
+    cfg = compose_config("train", ["data=homography", *overrides])
+    datamodule = hydra.utils.instantiate(cfg.data, _convert_="all")
+    datamodule.setup("fit" if split in ("train", "val") else "test")
+    dataset = {"train": datamodule.data_train, "val": datamodule.data_val,
+               "test": datamodule.data_test}[split]
+    shares = []
+    for index in range(0, len(dataset), max(1, len(dataset) // max_pairs)):
+        pair = dataset[index]
+        size1 = pair.get("image_size1", pair["image_size0"])
+        _, inside = warp_in_view(pair["keypoints0"].numpy(), pair["H_0to1"].double().numpy(),
+                                 size1.tolist())
+        shares.append(1.0 - inside.mean() if inside.size else 0.0)
+    return np.asarray(shares)
+
+
 def table(rows: dict[str, dict[str, int]]) -> str:
     lines = ["| matcher | matches | correct | wrong | 3-10 px | 10-30 px | >= 30 px | "
              "out of view | no partner |", "|---|" + "---:|" * 8]
@@ -126,7 +159,7 @@ def table(rows: dict[str, dict[str, int]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, int]]:
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", default="dynamicglue_disk,lightglue_pretrained",
                         help="comma-separated model configs (conf/model)")
@@ -134,7 +167,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, int]]:
     parser.add_argument("--split", default="test", choices=("val", "test"))
     parser.add_argument("--arg", action="append", default=[],
                         help="extra Hydra override of eval.py for the first model (repeatable)")
+    parser.add_argument("--overlap", action="store_true",
+                        help="instead: the share of keypoints that warp out of view, in the "
+                             "training pairs of stage 1b (experiment=release_disk_wallpapers) "
+                             "and the val / test pairs")
     args = parser.parse_args(argv)
+    if args.overlap:
+        return overlap_report(args.features)
     models = [m for m in args.models.split(",") if m]
     if not models:
         parser.error("--models: give at least one model config")
@@ -145,6 +184,24 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, int]]:
         rows[name] = split_breakdown([f"model={model}", f"features={args.features}", *extra],
                                      args.split)
     print(f"## homography {args.split} split: where the wrong matches are\n\n{table(rows)}")
+    return rows
+
+
+def overlap_report(features: str) -> dict[str, dict[str, float]]:
+    """Out-of-view shares of stage 1b's training pairs against the val and test pairs."""
+    stage = ["experiment=release_disk_wallpapers", f"features={features}"]
+    rows = {}
+    for split in ("train", "val", "test"):
+        shares = out_of_view_shares(stage, split)
+        rows[split] = {"pairs": float(shares.size), "mean": float(shares.mean()),
+                       "median": float(np.median(shares)),
+                       "p90": float(np.percentile(shares, 90))}
+    lines = ["| pairs of stage 1b | pairs read | out of view: mean | median | 90th percentile |",
+             "|---|---:|---:|---:|---:|"]
+    lines += [f"| {split} | {r['pairs']:.0f} | {100 * r['mean']:.1f}% | {100 * r['median']:.1f}% "
+              f"| {100 * r['p90']:.1f}% |" for split, r in rows.items()]
+    print("## keypoints of image 0 whose true position lies outside image 1\n\n"
+          + "\n".join(lines))
     return rows
 
 
