@@ -23,7 +23,7 @@ import torch
 from lightning import LightningDataModule
 from torch.utils.data import ConcatDataset, DataLoader, Sampler
 
-from datamodules.base import PairDataModule
+from datamodules.base import PairDataModule, stage_splits
 from dg_plugin.batching import collate_pairs
 
 
@@ -76,14 +76,12 @@ class InterleavedBatches(Sampler[list[int]]):
         needed = (self._num_primary_batches() // self.every) * self.secondary_batch_size
         while len(secondary) < needed:
             secondary += torch.randperm(self.secondary_length, generator=generator).tolist()
-        offset = self.primary_length
+        drawn = iter(secondary)
         for b in range(self._num_primary_batches()):
             yield primary[b * self.batch_size:(b + 1) * self.batch_size]
             if (b + 1) % self.every == 0:
-                k = (b + 1) // self.every - 1
-                chunk = secondary[k * self.secondary_batch_size:
-                                  (k + 1) * self.secondary_batch_size]
-                yield [offset + i for i in chunk]
+                yield [self.primary_length + next(drawn)
+                       for _ in range(self.secondary_batch_size)]
 
 
 class MixedDataModule(LightningDataModule):
@@ -127,12 +125,8 @@ class MixedDataModule(LightningDataModule):
     def prepare_data(self) -> None:
         self._attach()
         self.primary.prepare_data()
-        if self._fitting():
+        if "train" in stage_splits(self):
             self.secondary.prepare_data()
-
-    def _fitting(self) -> bool:
-        function = getattr(getattr(self.trainer, "state", None), "fn", None)
-        return getattr(function, "value", "fit") == "fit"
 
     def setup(self, stage: str | None = None) -> None:
         self._attach()

@@ -247,8 +247,11 @@ def relative_homography(H_a: np.ndarray, H_b: np.ndarray) -> np.ndarray:
     return H / H[2, 2]
 
 
-def _inside(points: np.ndarray, valid: np.ndarray, image_size: Sequence[float]) -> np.ndarray:
-    # Pixel centres are integers, so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5].
+def inside_image(points: np.ndarray, valid: np.ndarray, image_size: Sequence[float]
+                 ) -> np.ndarray:
+    """``(N,)``: each of ``points (N, 2)`` is ``valid`` (:func:`warp_points`) and lies inside an
+    image of ``image_size`` (W, H). Pixel centres are integers, so the image spans
+    ``[-0.5, W - 0.5] x [-0.5, H - 0.5]``; a keypoint that warps outside is non-matchable."""
     with np.errstate(invalid="ignore"):
         return valid & (points[:, 0] >= -0.5) & (points[:, 0] <= image_size[0] - 0.5) & \
             (points[:, 1] >= -0.5) & (points[:, 1] <= image_size[1] - 0.5)
@@ -288,7 +291,7 @@ def homography_gt_matches(keypoints0: np.ndarray, keypoints1: np.ndarray, H_0to1
     for points, other, H, size in ((keypoints0, keypoints1, H_0to1, image_size1),
                                    (keypoints1, keypoints0, np.linalg.inv(H_0to1), image_size0)):
         projected, valid = warp_points(H, points)
-        inside = _inside(projected, valid, size)
+        inside = inside_image(projected, valid, size)
         candidates.append(directional_labels(projected, np.ones(len(points), dtype=bool),
                                              inside, other, match_px, unmatchable_px))
     return mutual_labels(candidates[0], candidates[1])

@@ -37,6 +37,8 @@ sys.path.insert(0, str(ROOT))  # eval.py's model loading, dg_plugin from a check
 
 STREET_VALIDATION = ("data.num_val_sequences=4", "data.moving.epipolar_px=5.0",
                      "data.moving.mask_px=2.0")
+
+
 def filter_matches(log_assignment: Tensor, matchability0: Tensor, matchability1: Tensor,
                    threshold: float, matchability_threshold: float = 0.0) -> Tensor:
     """``matches0 (N,)`` of one pair: mutual maxima of ``P`` above ``threshold`` (the model's own
@@ -63,17 +65,16 @@ def filter_matches(log_assignment: Tensor, matchability0: Tensor, matchability1:
     matches0 = mutual_matches(log_assignment[:-1, :-1], threshold)[0]
     if matchability_threshold == 0.0:
         return matches0
-    matched = matches0 >= 0
-    weak = torch.zeros_like(matched)
-    weak[matched] = matchability0[matched] * matchability1[matches0[matched]] \
-        <= matchability_threshold
-    return torch.where(weak, torch.full_like(matches0, -1), matches0)
+    partner_matchability = matchability1[matches0.clamp(min=0)]
+    weak = (matches0 >= 0) & (matchability0 * partner_matchability <= matchability_threshold)
+    return matches0.masked_fill(weak, -1)
 
 
 def forward_split(overrides: Sequence[str]) -> list[tuple[dict[str, Any], list[Tensor],
                                                           list[Tensor], list[Tensor]]]:
     """``(batch, log_assignments, matchability0s, matchability1s)`` of every validation batch
-    under eval.py's configuration (the model's filter at 0, so nothing is lost)."""
+    under eval.py's configuration. The model's own filter does not matter: every filter is
+    applied again to the full ``log_assignment``."""
     import hydra
 
     from dg_plugin.metrics import pair_slices

@@ -41,16 +41,13 @@ FIELDS = ("matches", "correct", "wrong", "near_miss", "middle", "gross", "out_of
 def warp_in_view(keypoints0: np.ndarray, H_0to1: np.ndarray, image_size1: Sequence[float]
                  ) -> tuple[np.ndarray, np.ndarray]:
     """``(N, 2)`` true positions of ``keypoints0`` in image 1 (inf behind the horizon) and
-    ``(N,)`` whether each lies inside ``[0, W) x [0, H)`` of image 1."""
-    from dg_plugin.homography import warp_points
+    ``(N,)`` whether each lies inside image 1, by the rule of the ground-truth labels
+    (:func:`dg_plugin.homography.inside_image`)."""
+    from dg_plugin.homography import inside_image, warp_points
 
     warped, valid = warp_points(np.asarray(H_0to1, np.float64), keypoints0)
-    warped = np.where(valid[:, None], warped, np.inf)  # behind the horizon: no partner
-    width, height = float(image_size1[0]), float(image_size1[1])
-    with np.errstate(invalid="ignore"):
-        inside = (valid & (warped[:, 0] >= 0) & (warped[:, 0] < width) & (warped[:, 1] >= 0)
-                  & (warped[:, 1] < height))
-    return warped, inside
+    inside = inside_image(warped, valid, image_size1)
+    return np.where(valid[:, None], warped, np.inf), inside  # behind the horizon: no partner
 
 
 def error_breakdown(keypoints0: np.ndarray, keypoints1: np.ndarray, matches0: np.ndarray,
@@ -61,7 +58,7 @@ def error_breakdown(keypoints0: np.ndarray, keypoints1: np.ndarray, matches0: np
         keypoints0, keypoints1: ``(N, 2)`` / ``(M, 2)`` pixels (x, y).
         matches0: ``(N,)`` index into ``keypoints1``, -1 = unmatched.
         H_0to1: ``(3, 3)``, ``x1 ~ H_0to1 x0``.
-        image_size1: ``(W, H)`` of image 1; a warp inside ``[0, W) x [0, H)`` is in view.
+        image_size1: ``(W, H)`` of image 1 (:func:`warp_in_view` tells what is in view).
 
     Returns:
         ``matches``; ``correct`` (transfer error < 3 px) and ``wrong``; the wrong ones by error,
