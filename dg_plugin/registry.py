@@ -22,6 +22,7 @@ ENTRY_POINT_GROUP = "dg_plugin.zoo"
 
 _MATCHERS: dict[str, Any] = {
     "dynamicglue": "dg_plugin.models.dynamicglue:DynamicGlue",
+    "dynamicglue_lg": "dg_plugin.models.dynamicglue_lg:DynamicGlueLG",
     "lightglue": "dg_plugin.models.lightglue:LightGlue",
     "mnn": "dg_plugin.models.mnn:MutualNearestNeighbor",
     "superglue": "dg_plugin.models.superglue:SuperGlue",

@@ -430,6 +430,14 @@ class LightGlue(Matcher):
         return {"log_assignment": assignment, "layers": None, "stop": stop,
                 "layers0": layers0, "layers1": layers1}
 
+    def _match_batch_pair(self, data: dict[str, Any], b: int, pair0: slice, pair1: slice
+                          ) -> dict[str, Any]:
+        """:meth:`_match_pair` of pair ``b`` of the batch ``data`` (its keypoints ``pair0`` /
+        ``pair1``); subclasses that need more of the batch override this."""
+        return self._match_pair(data["keypoints0"][pair0], data["keypoints1"][pair1],
+                                data["descriptors0"][pair0], data["descriptors1"][pair1],
+                                data["image_size0"][b], data["image_size1"][b])
+
     def match(self, data: dict[str, Any]) -> dict[str, Any]:
         """Match a batch (see :mod:`dg_plugin.batching`); the outputs of the class docstring."""
         check_pair_inputs(data, descriptor_dim=self.input_dim)
@@ -444,9 +452,7 @@ class LightGlue(Matcher):
         log_assignment, per_layer, stops, tokens = [], [], [], []
         for b, (pair0, pair1) in enumerate(zip(pair_slices(data["ptr0"]),
                                                pair_slices(data["ptr1"]))):
-            result = self._match_pair(data["keypoints0"][pair0], data["keypoints1"][pair1],
-                                      data["descriptors0"][pair0], data["descriptors1"][pair1],
-                                      data["image_size0"][b], data["image_size1"][b])
+            result = self._match_batch_pair(data, b, pair0, pair1)
             log_assignment.append(result["log_assignment"])
             per_layer.append(result["layers"])
             tokens.append(result.get("tokens"))

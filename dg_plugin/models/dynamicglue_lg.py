@@ -1,0 +1,469 @@
+"""DynamicGlue-LG: the authors' LightGlue layers on DynamicGlue's sparse graphs, warm-started.
+
+The paper's model (:class:`dg_plugin.models.dynamicglue.DynamicGlue`, TransformerConv + PairNorm)
+learns everything from this project's data. This second architecture keeps LightGlue's blocks,
+heads and confidence classifiers unchanged, so the authors' weights (:data:`PRETRAINED`, the
+same sha256-checked wheel files as ``lightglue-disk``) load into it as they are, and restricts
+what each keypoint attends to:
+
+- **self graph**: the keypoint itself, its ``k_self`` nearest keypoints (pixel distance) and
+  ``num_anchors`` shared anchors of its image. Every keypoint attends to the anchors and every
+  anchor attends to all keypoints of its image, so information crosses the image in two hops
+  while the cost stays ``O(N (k_self + A))``. Anchors are the highest-scoring keypoints
+  (``anchors="score"``: ``scores0/1`` of the batch where given, else the first keypoints, the
+  strongest-first order of :func:`dg_plugin.extract`) or a farthest-point sample of the
+  keypoints (``anchors="spread"``). ``self_graph="dense"`` keeps LightGlue's dense self attention.
+- **cross graph**: each keypoint's ``k_cross`` most similar keypoints of the other image
+  (cosine of the current embeddings, recomputed before every cross block) and, symmetrically,
+  the keypoints that count it among theirs: one undirected edge set ``U`` used in both
+  directions, as LightGlue's one shared query/key projection is.
+- **edge features** on the cross edges, DynamicGlue's five (:func:`dg_plugin.geometry.
+  cross_edge_features`: log symmetric epipolar distance under a weighted 8-point ``F`` fitted
+  once per pair to the descriptors' mutual nearest neighbours, its mean and min over ``U``, the
+  match-weight sum, the time difference), enter each cross block through two projections
+  initialised at zero: a per-head logit bias ``w_h . a_ij`` and a value term ``W a_ij``::
+
+      alpha_ijh = softmax_{j in U(i)} ( q_ih . k_jh / sqrt(C) + w_lh . a_ij )
+      m_ih      = sum_j alpha_ijh (v_jh + (W_l a_ij)_h)
+
+  At zero the model is exactly the authors' LightGlue with its attention masked to these graphs
+  (``tests/test_dynamicglue_lg.py`` compares the two), so fine-tuning starts from what the
+  pretrained network already does and learns how much the geometry should count.
+
+Depth stays adaptive: the confidence heads and LightGlue's early-exit and pruning rules are
+inherited (:class:`dg_plugin.models.lightglue.LightGlue`); a pruned keypoint leaves the graphs,
+which are rebuilt on the points that remain. Training uses LightGlue's deep supervision and
+token-confidence loss; ``moving_loss_weight`` weighs keypoints on moving objects in the
+unmatchable terms, as in DynamicGlue.
+
+Why not PyG's ``TransformerConv`` here: the pretrained blocks apply rotary encodings to queries
+and keys and a shared query/key projection in the cross block, which ``TransformerConv`` has no
+form for. The attention is written with gathers and PyG's grouped softmax
+(:func:`torch_geometric.utils.softmax`) instead.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch_geometric.utils import softmax as grouped_softmax
+
+from dg_plugin.batching import ensure_batched
+from dg_plugin.geometry import (cross_edge_features, normalize_keypoints, symmetric_epipolar_distance,
+                                weighted_fundamental)
+from dg_plugin.graph import (cross_topk_edges, descriptor_similarity, mutual_nearest_matches,
+                             self_knn_edges)
+from dg_plugin.losses import batch_nll_loss, token_confidence_loss
+from dg_plugin.models.base import check_pair_inputs
+from dg_plugin.models.dynamicglue import EDGE_DIM, scale_edge_features
+from dg_plugin.models.lightglue import (CrossBlock, LightGlue, SelfBlock,
+                                        normalize_keypoints_lightglue, rotate)
+
+SELF_GRAPHS = ("knn_anchors", "dense")
+ANCHOR_RULES = ("score", "spread")
+
+
+# Graphs -------------------------------------------------------------------------------------------
+
+def knn_table(keypoints: Tensor, k: int) -> Tensor:
+    """``(N, 1 + min(k, N - 1))``: each keypoint itself, then its ``k`` nearest (pixels)."""
+    n = keypoints.shape[0]
+    own = torch.arange(n, device=keypoints.device)[:, None]
+    k = min(k, n - 1)
+    if k <= 0:
+        return own
+    edges = self_knn_edges(keypoints, torch.tensor([0, n], device=keypoints.device), k)
+    return torch.cat([own, edges[0].reshape(n, k)], 1)  # edges come grouped by target
+
+
+def farthest_point_sample(points: Tensor, count: int) -> Tensor:
+    """``count`` indices of ``points (N, 2)``: greedy farthest-point sampling from the first
+    point (deterministic; ties go to the lower index)."""
+    n = points.shape[0]
+    count = min(count, n)
+    if count <= 0:
+        return torch.empty(0, dtype=torch.long, device=points.device)
+    chosen = torch.empty(count, dtype=torch.long, device=points.device)
+    chosen[0] = 0
+    distance = (points - points[0]).square().sum(-1)
+    for step in range(1, count):
+        chosen[step] = distance.argmax()
+        distance = torch.minimum(distance, (points - points[chosen[step]]).square().sum(-1))
+    return chosen
+
+
+def select_anchors(keypoints: Tensor, scores: Tensor | None, count: int, rule: str) -> Tensor:
+    """The anchor indices of one image (sorted ascending), ``min(count, N)`` of them.
+
+    ``rule="score"``: the ``count`` highest ``scores`` (None: the first ``count`` keypoints,
+    the strongest-first order of :func:`dg_plugin.extract`); ``"spread"``:
+    :func:`farthest_point_sample` of the keypoints.
+    """
+    n = keypoints.shape[0]
+    count = min(count, n)
+    if count <= 0:
+        return torch.empty(0, dtype=torch.long, device=keypoints.device)
+    if rule == "spread":
+        anchors = farthest_point_sample(keypoints, count)
+    elif scores is None:
+        anchors = torch.arange(count, device=keypoints.device)
+    else:
+        anchors = torch.topk(scores, count, sorted=False).indices
+    return anchors.sort().values
+
+
+def union_cross_edges(x0: Tensor, x1: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """The undirected cross graph ``U`` of one pair: ``(i, j)`` where ``j`` is among the ``k``
+    most similar (cosine) of ``x1`` to ``x0[i]`` or ``i`` among the ``k`` most similar of
+    ``x0`` to ``x1[j]``. Returns ``index0 (E,)``, ``index1 (E,)`` sorted by ``(i, j)``."""
+    n, m = x0.shape[0], x1.shape[0]
+    ptr0 = torch.tensor([0, n], device=x0.device)
+    ptr1 = torch.tensor([0, m], device=x0.device)
+    with torch.no_grad():
+        edges_0to1, edges_1to0 = cross_topk_edges(x0, x1, ptr0, ptr1, k)
+    index0 = torch.cat([edges_1to0[1], edges_0to1[0]])
+    index1 = torch.cat([edges_1to0[0], edges_0to1[1]])
+    key = torch.unique(index0 * m + index1)  # sorted
+    return key // m, key % m
+
+
+# Sparse attention ---------------------------------------------------------------------------------
+
+def _rows(linear: nn.Linear, x: Tensor, heads: int) -> Tensor:
+    """``linear(x)`` as ``(N, heads, C)``: node-major, so that gathers of nodes are row
+    selections (``index_select``, whose backward is one ``index_add``)."""
+    return linear(x).unflatten(-1, (heads, -1))
+
+
+def sparse_self_block(block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tensor],
+                      neighbours: Tensor, anchors: Tensor) -> Tensor:
+    """``block(x, rotation)`` with keypoint ``i`` attending to ``neighbours[i]`` (``(N, k)``)
+    and the ``anchors`` (``(A,)``), and each anchor to every keypoint (module docstring)."""
+    n, k = neighbours.shape
+    heads = block.num_heads
+    cos, sin = rotation
+    rotation = (cos[:, None], sin[:, None])
+    query = rotate(_rows(block.query, x, heads), rotation)  # (N, H, C)
+    key = rotate(_rows(block.key, x, heads), rotation)
+    value = _rows(block.value, x, heads)
+    scale = query.shape[-1] ** -0.5
+    flat = neighbours.reshape(-1)
+    key_n = key.index_select(0, flat).view(n, k, heads, -1)
+    value_n = value.index_select(0, flat).view(n, k, heads, -1)
+    logits_n = torch.einsum("nhc,nkhc->nhk", query * scale, key_n)  # (N, H, k)
+    if anchors.numel():
+        is_anchor = torch.zeros(n, dtype=torch.bool, device=x.device)
+        is_anchor[anchors] = True
+        # an anchor among the neighbours is counted once, in the anchor block
+        logits_n = logits_n.masked_fill(is_anchor[neighbours][:, None, :], -math.inf)
+        query_h = query.transpose(0, 1)  # (H, N, C)
+        key_h, value_h = key.transpose(0, 1), value.transpose(0, 1)
+        key_a, value_a = key_h[:, anchors], value_h[:, anchors]  # (H, A, C)
+        logits_a = (query_h * scale) @ key_a.transpose(-1, -2)  # (H, N, A)
+        weights = torch.softmax(torch.cat([logits_n, logits_a.transpose(0, 1)], -1), -1)
+        context = (torch.einsum("nhk,nkhc->nhc", weights[..., :k], value_n)
+                   + (weights[..., k:].transpose(0, 1) @ value_a).transpose(0, 1))
+        dense = F.scaled_dot_product_attention(query_h[:, anchors], key_h, value_h)  # (H, A, C)
+        context = context.index_copy(0, anchors, dense.transpose(0, 1))
+    else:
+        context = torch.einsum("nhk,nkhc->nhc", torch.softmax(logits_n, -1), value_n)
+    message = block.merge(context.flatten(-2))
+    return x + block.ffn(torch.cat([x, message], -1))
+
+
+def sparse_cross_block(block: CrossBlock, x0: Tensor, x1: Tensor, index0: Tensor, index1: Tensor,
+                       bias_to0: Tensor | None = None, bias_to1: Tensor | None = None,
+                       value_to0: Tensor | None = None, value_to1: Tensor | None = None
+                       ) -> tuple[Tensor, Tensor]:
+    """``block(x0, x1)`` with attention restricted to the edges ``(index0[e], index1[e])``,
+    used in both directions. ``bias_to0/1 (E, H)`` are added to the logits of the edges into
+    image 0 / 1, ``value_to0/1 (E, H, C)`` to the values they carry (None: nothing)."""
+    n, m = x0.shape[0], x1.shape[0]
+    heads = block.num_heads
+    qk0, qk1 = _rows(block.query_key, x0, heads), _rows(block.query_key, x1, heads)
+    value0, value1 = _rows(block.value, x0, heads), _rows(block.value, x1, heads)
+    channels = qk0.shape[-1]
+    logits = ((qk0.index_select(0, index0) * qk1.index_select(0, index1)).sum(-1)
+              * channels ** -0.5)  # (E, H)
+
+    def attend(targets: Tensor, sources: Tensor, values: Tensor, size: int,
+               bias: Tensor | None, extra: Tensor | None) -> Tensor:
+        alpha = grouped_softmax(logits if bias is None else logits + bias, targets,
+                                num_nodes=size)  # (E, H)
+        carried = values.index_select(0, sources)  # (E, H, C)
+        if extra is not None:
+            carried = carried + extra
+        context = carried.new_zeros(size, heads, channels).index_add_(
+            0, targets, alpha.unsqueeze(-1) * carried)
+        return block.merge(context.flatten(-2))
+
+    message0 = attend(index0, index1, value1, n, bias_to0, value_to0)
+    message1 = attend(index1, index0, value0, m, bias_to1, value_to1)
+    return (x0 + block.ffn(torch.cat([x0, message0], -1)),
+            x1 + block.ffn(torch.cat([x1, message1], -1)))
+
+
+class DynamicGlueLG(LightGlue):
+    """LightGlue's layers on DynamicGlue's sparse graphs (see the module docstring).
+
+    Inputs: those of :class:`LightGlue` (``image_size0/1`` needed), plus ``t0/1`` when
+    ``edge_features`` and ``use_time``, optionally ``K0/1`` (the epipolar features then use
+    calibrated coordinates) and ``scores0/1`` (anchor choice). Outputs: those of
+    :class:`LightGlue`.
+
+    Args:
+        weights: ``"disk"``, ``"aliked"`` or ``"xfeat"``: start from the authors' LightGlue
+            (the default, ``"disk"``); None: random initialisation.
+        self_graph: ``"knn_anchors"`` (default) or ``"dense"``.
+        k_self: nearest keypoints each keypoint attends to besides itself (default 20).
+        num_anchors: shared anchors per image (default 128; 0: kNN only).
+        anchors: ``"score"`` or ``"spread"`` (module docstring).
+        k_cross: most similar keypoints of the other image per keypoint (default 10).
+        edge_features: add the five epipolar / time features to the cross attention.
+        use_time: False zeroes the time-difference feature (and ``t0/1`` are not needed).
+        epipolar_eps, fallback_distance, max_distance: as for
+            :class:`~dg_plugin.models.dynamicglue.DynamicGlue`.
+        moving_loss_weight: weight of keypoints labelled moving in the unmatchable NLL terms.
+        Other arguments: as for :class:`LightGlue`.
+
+    Raises:
+        ValueError: an unknown ``self_graph`` or ``anchors``, a negative count, or the
+            errors of :class:`LightGlue`.
+    """
+
+    def __init__(self, *, weights: str | None = "disk", self_graph: str = "knn_anchors",
+                 k_self: int = 20, num_anchors: int = 128, anchors: str = "score",
+                 k_cross: int = 10, edge_features: bool = True, use_time: bool = True,
+                 epipolar_eps: float = 1e-8, fallback_distance: float = 1e2,
+                 max_distance: float = 1e4, moving_loss_weight: float = 1.0,
+                 **lightglue: Any) -> None:
+        if self_graph not in SELF_GRAPHS:
+            raise ValueError(f"self_graph must be one of {SELF_GRAPHS}, got {self_graph!r}")
+        if anchors not in ANCHOR_RULES:
+            raise ValueError(f"anchors must be one of {ANCHOR_RULES}, got {anchors!r}")
+        for name, value in (("k_self", k_self), ("num_anchors", num_anchors)):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if k_cross < 1:
+            raise ValueError(f"k_cross must be >= 1, got {k_cross}")
+        if not moving_loss_weight > 0:
+            raise ValueError(f"moving_loss_weight must be > 0, got {moving_loss_weight}")
+        super().__init__(weights=weights, **lightglue)
+        self.self_graph = self_graph
+        self.k_self = k_self
+        self.num_anchors = num_anchors
+        self.anchors = anchors
+        self.k_cross = k_cross
+        self.edge_features = edge_features
+        self.use_time = use_time
+        self.epipolar_eps = epipolar_eps
+        self.fallback_distance = fallback_distance
+        self.max_distance = max_distance
+        self.moving_loss_weight = float(moving_loss_weight)
+        if edge_features:
+            self.edge_logits = nn.ModuleList(nn.Linear(EDGE_DIM, self.num_heads, bias=False)
+                                             for _ in range(self.n_layers))
+            self.edge_values = nn.ModuleList(nn.Linear(EDGE_DIM, self.descriptor_dim, bias=False)
+                                             for _ in range(self.n_layers))
+            for linear in (*self.edge_logits, *self.edge_values):
+                nn.init.zeros_(linear.weight)
+
+    @staticmethod
+    def architecture_conf(conf: dict[str, Any]) -> dict[str, Any]:
+        """:meth:`LightGlue.architecture_conf` with ``weights=None``: a model whose weights come
+        from a checkpoint is built without reading the authors' file."""
+        weights = conf.get("weights", "disk")
+        settings = LightGlue.architecture_conf({**conf, "weights": weights})
+        return {**settings, "weights": None}
+
+    # Geometry ---------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def _pair_geometry(self, data: dict[str, Any], b: int, pair0: slice, pair1: slice
+                       ) -> dict[str, Any] | None:
+        """The pair's normalised points, weighted 8-point ``F`` (or None), weight sum and time
+        difference, for the edge features; None without edge features."""
+        if not self.edge_features:
+            return None
+        keypoints0, keypoints1 = data["keypoints0"][pair0], data["keypoints1"][pair1]
+        if data.get("K0") is not None and not isinstance(data["K0"], list):
+            points0 = normalize_keypoints(keypoints0, K=data["K0"][b])
+            points1 = normalize_keypoints(keypoints1, K=data["K1"][b])
+        else:
+            points0 = normalize_keypoints(keypoints0, data["image_size0"][b])
+            points1 = normalize_keypoints(keypoints1, data["image_size1"][b])
+        fundamental, weight_sum = None, 0.0
+        if keypoints0.shape[0] and keypoints1.shape[0]:
+            similarity = descriptor_similarity(data["descriptors0"][pair0],
+                                               data["descriptors1"][pair1])
+            index0, index1, weights = mutual_nearest_matches(similarity)
+            fundamental = weighted_fundamental(points0[index0], points1[index1], weights)
+            weight_sum = weights.sum() if fundamental is not None else 0.0
+        dt = 0.0
+        if self.use_time:
+            t0 = torch.as_tensor(data["t0"], dtype=torch.float64).reshape(-1)[b]
+            t1 = torch.as_tensor(data["t1"], dtype=torch.float64).reshape(-1)[b]
+            dt = float(t1 - t0)
+        return {"points0": points0, "points1": points1, "fundamental": fundamental,
+                "weight_sum": weight_sum, "dt": dt}
+
+    def _edge_terms(self, layer: int, geometry: dict[str, Any] | None, kept0: Tensor,
+                    kept1: Tensor, index0: Tensor, index1: Tensor) -> list[Tensor | None]:
+        """``bias_to0, bias_to1, value_to0, value_to1`` of :func:`sparse_cross_block` for the
+        edges ``(index0, index1)`` among the kept keypoints ``kept0/1`` (original indices)."""
+        if geometry is None:
+            return [None] * 4
+        with torch.no_grad():
+            edges = torch.stack([kept0[index0], kept1[index1]])
+            # features of the edges into image 1 (source in 0) and into image 0 (source in 1)
+            to1, to0 = cross_edge_features(
+                geometry["points0"], geometry["points1"], edges, edges.flip(0),
+                geometry["fundamental"], geometry["weight_sum"], geometry["dt"],
+                eps=self.epipolar_eps, fallback_distance=self.fallback_distance,
+                max_distance=self.max_distance)
+            to0, to1 = scale_edge_features(to0), scale_edge_features(to1)
+        heads, channels = self.num_heads, self.descriptor_dim // self.num_heads
+        logits, values = self.edge_logits[layer], self.edge_values[layer]
+        return [logits(to0), logits(to1), values(to0).view(-1, heads, channels),
+                values(to1).view(-1, heads, channels)]
+
+    # Model --------------------------------------------------------------------------------------
+
+    def _self_graph(self, keypoints: Tensor, scores: Tensor | None) -> tuple[Tensor, Tensor] | None:
+        """``(neighbours (N, k), anchors (A,))`` of one image, None for dense self attention."""
+        if self.self_graph == "dense":
+            return None
+        return (knn_table(keypoints, self.k_self),
+                select_anchors(keypoints, scores, self.num_anchors, self.anchors))
+
+    def _self(self, block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tensor],
+              graph: tuple[Tensor, Tensor] | None) -> Tensor:
+        if graph is None:
+            return block(x, rotation)
+        return sparse_self_block(block, x, rotation, *graph)
+
+    def _match_batch_pair(self, data: dict[str, Any], b: int, pair0: slice, pair1: slice
+                           ) -> dict[str, Any]:
+        keypoints0, keypoints1 = data["keypoints0"][pair0], data["keypoints1"][pair1]
+        n, m = keypoints0.shape[0], keypoints1.shape[0]
+        x0 = self.input_projection(data["descriptors0"][pair0])
+        x1 = self.input_projection(data["descriptors1"][pair1])
+        layers0 = torch.full((n,), self.n_layers, dtype=torch.long, device=x0.device)
+        layers1 = torch.full((m,), self.n_layers, dtype=torch.long, device=x0.device)
+        if n == 0 or m == 0:  # nothing to attend to: no layer runs
+            assignment = self.heads[-1](x0, x1)[0]
+            return {"log_assignment": assignment, "layers": [assignment] * self.n_layers,
+                    "stop": self.n_layers, "layers0": layers0, "layers1": layers1,
+                    "tokens": [(self._token_confidence(layer, x0),
+                                self._token_confidence(layer, x1))
+                               for layer in range(self.n_layers - 1)]}
+        scores0 = data["scores0"][pair0] if data.get("scores0") is not None else None
+        scores1 = data["scores1"][pair1] if data.get("scores1") is not None else None
+        geometry = self._pair_geometry(data, b, pair0, pair1)
+        rotation0 = self.positional_encoding(normalize_keypoints_lightglue(
+            keypoints0, data["image_size0"][b]))
+        rotation1 = self.positional_encoding(normalize_keypoints_lightglue(
+            keypoints1, data["image_size1"][b]))
+        graph0 = self._self_graph(keypoints0, scores0)
+        graph1 = self._self_graph(keypoints1, scores1)
+        adaptive = self._adaptive()
+        early_stop = adaptive and self.depth_confidence > 0
+        prune = adaptive and self.width_confidence > 0
+        index0 = torch.arange(n, device=x0.device)
+        index1 = torch.arange(m, device=x0.device)
+        per_layer: list[Tensor] = []
+        tokens: list[tuple[Tensor, Tensor]] = []
+        for layer in range(self.n_layers):
+            block = self.layers[layer]
+            x0 = self._self(block.self_block, x0, rotation0, graph0)
+            x1 = self._self(block.self_block, x1, rotation1, graph1)
+            edge0, edge1 = union_cross_edges(x0.detach(), x1.detach(), self.k_cross)
+            terms = self._edge_terms(layer, geometry, index0, index1, edge0, edge1)
+            x0, x1 = sparse_cross_block(block.cross_block, x0, x1, edge0, edge1, *terms)
+            if not adaptive:
+                per_layer.append(self.heads[layer](x0, x1)[0])
+                if layer < self.n_layers - 1:
+                    tokens.append((self._token_confidence(layer, x0),
+                                   self._token_confidence(layer, x1)))
+                continue
+            if layer == self.n_layers - 1:
+                break
+            confidence0 = confidence1 = None
+            if early_stop:
+                confidence0 = self._token_confidence(layer, x0)
+                confidence1 = self._token_confidence(layer, x1)
+                if self._should_stop(confidence0, confidence1, layer, n + m):
+                    break
+            if prune:
+                keep0 = self._keep(layer, x0, confidence0)
+                keep1 = self._keep(layer, x1, confidence1)
+                if not bool(keep0.all()) or not bool(keep1.all()):
+                    if not bool(keep0.any()) or not bool(keep1.any()):
+                        # an image without points: nothing left to match, stop here
+                        break
+                    layers0[index0[~keep0]] = layer + 1
+                    layers1[index1[~keep1]] = layer + 1
+                    index0, x0 = index0[keep0], x0[keep0]
+                    index1, x1 = index1[keep1], x1[keep1]
+                    rotation0 = (rotation0[0][keep0], rotation0[1][keep0])
+                    rotation1 = (rotation1[0][keep1], rotation1[1][keep1])
+                    graph0 = self._self_graph(keypoints0[index0],
+                                              None if scores0 is None else scores0[index0])
+                    graph1 = self._self_graph(keypoints1[index1],
+                                              None if scores1 is None else scores1[index1])
+        stop = layer + 1
+        layers0.clamp_(max=stop)
+        layers1.clamp_(max=stop)
+        if not adaptive:
+            return {"log_assignment": per_layer[-1], "layers": per_layer, "stop": stop,
+                    "layers0": layers0, "layers1": layers1, "tokens": tokens}
+        return {"log_assignment": self._scatter_assignment(layer, x0, x1, index0, index1, n, m),
+                "layers": None, "stop": stop, "layers0": layers0, "layers1": layers1}
+
+    def _scatter_assignment(self, layer: int, x0: Tensor, x1: Tensor, index0: Tensor,
+                            index1: Tensor, n: int, m: int) -> Tensor:
+        """Head ``layer`` on the kept points, in the ``(n + 1, m + 1)`` layout (pruned points
+        certainly unmatched)."""
+        kept = self.heads[layer](x0, x1)[0]
+        if index0.numel() == n and index1.numel() == m:
+            return kept
+        assignment = kept.new_full((n + 1, m + 1), -math.inf)
+        assignment[n, m] = 0.0
+        assignment[:n, m] = 0.0
+        assignment[n, :m] = 0.0
+        assignment[index0[:, None], index1[None, :]] = kept[:-1, :-1]
+        assignment[index0, m] = kept[:-1, -1]
+        assignment[n, index1] = kept[-1, :-1]
+        return assignment
+
+    def match(self, data: dict[str, Any]) -> dict[str, Any]:
+        """Match a batch (see :mod:`dg_plugin.batching`); the outputs of :class:`LightGlue`."""
+        check_pair_inputs(data, descriptor_dim=self.input_dim,
+                          need_time=self.edge_features and self.use_time)
+        return super().match(data)
+
+    def loss(self, pred: dict[str, Any], data: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
+        """:meth:`LightGlue.loss` with ``moving_loss_weight`` in every layer's NLL."""
+        if self.moving_loss_weight == 1.0 or "layer_log_assignments" not in pred:
+            return super().loss(pred, data)
+        data = ensure_batched(data)
+        totals, logs = [], []
+        for log_assignment in pred["layer_log_assignments"]:
+            total, terms = batch_nll_loss(log_assignment, data, self.moving_loss_weight)
+            totals.append(total)
+            logs.append(terms)
+        nll = torch.stack(totals).mean()
+        terms = {key: torch.stack([t[key] for t in logs]).mean() for key in logs[0]}
+        terms["loss/last_layer"] = logs[-1]["loss/total"]
+        if self.n_layers < 2 or self.confidence_loss_weight == 0:
+            terms["loss/total"] = nll.detach()
+            return nll, terms
+        confidence = token_confidence_loss(*self.confidence_targets(pred))
+        total = nll + self.confidence_loss_weight * confidence
+        terms.update({"loss/nll": nll.detach(), "loss/confidence": confidence.detach(),
+                      "loss/total": total.detach()})
+        return total, terms
