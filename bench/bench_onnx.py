@@ -2,8 +2,8 @@
 
 ::
 
-    python tools/bench_onnx.py [--keypoints 1024 2048] [--repeats 10] [--threads 2]
-    python tools/bench_onnx.py --street     # agreement only, on rendered street pairs (SIFT)
+    python bench/bench_onnx.py [--keypoints 1024 2048] [--repeats 10] [--threads 2]
+    python bench/bench_onnx.py --street     # agreement only, on rendered street pairs (SIFT)
 
 The model has the default architecture (``conf/model/dynamicglue.yaml``: width 256, 9 layers,
 4 heads, k = 10) with 128-D (SIFT-sized) input descriptors and a fixed random initialisation

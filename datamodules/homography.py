@@ -300,7 +300,7 @@ class HomographyDataModule(PairDataModule):
                 if not Path(extra).is_dir():
                     raise FileNotFoundError(
                         f"data.train_roots: {extra} is not a folder of photographs (the release "
-                        f"recipe's wallpapers: python tools/fetch_photos.py)")
+                        f"recipe's wallpapers: python tools/release/fetch_photos.py)")
                 photos["train"].extend(list_photos(extra))
             self._photos = photos
         return self._photos

@@ -1,4 +1,4 @@
-"""``data=waymo``: Waymo Open Perception segments converted by ``tools/waymo_convert.py``.
+"""``data=waymo``: Waymo Open Perception segments converted by ``dg_plugin/io/waymo_convert.py``.
 
 ``data.root`` holds segment folders (at any depth, e.g. ``training/<segment>`` and
 ``validation/<segment>``; a sequence is named by its path relative to the root), each::
@@ -36,7 +36,7 @@ def read_waymo_calib(path: Path) -> dict[str, Any]:
     """``calib.json`` of a converted segment, checked (errors name the file and key)."""
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist; convert the segment with "
-                                f"tools/waymo_convert.py")
+                                f"dg_plugin/io/waymo_convert.py")
     try:
         data = json.loads(path.read_text())
     except ValueError as error:
@@ -70,7 +70,7 @@ class WaymoDataModule(SequenceDataModule):
                          test_sequences=test_sequences, stride=stride, **kwargs)
 
     def root_help(self) -> str:
-        return ("segments converted by tools/waymo_convert.py (each with calib.json, images/, "
+        return ("segments converted by dg_plugin/io/waymo_convert.py (each with calib.json, images/, "
                 "vehicle_poses.txt, depth/, masks/, instances.json), e.g. training/<segment> and "
                 "validation/<segment>. Download the Perception TFRecords from "
                 "https://waymo.com/open and convert them first")
@@ -130,5 +130,5 @@ class WaymoDataModule(SequenceDataModule):
                 poses.append(frame_poses)
         except (OSError, ValueError, KeyError, TypeError) as error:
             raise ValueError(f"{path} is missing or malformed ({type(error).__name__}: {error}); "
-                             f"see tools/waymo_convert.py for the layout") from None
+                             f"see dg_plugin/io/waymo_convert.py for the layout") from None
         return instances, poses

@@ -129,14 +129,10 @@ def _from_checkpoint(path: Path, overrides: Mapping[str, Any]) -> "PairMatcher":
 
 
 def _from_folder(folder: Path, overrides: Mapping[str, Any]) -> "PairMatcher":
-    from safetensors.torch import load_file
+    from dg_plugin.weights import load_folder_weights
 
-    config_path, weights_path = folder / CONFIG_FILE, folder / WEIGHTS_FILE
-    for path in (config_path, weights_path):
-        if not path.is_file():
-            raise FileNotFoundError(f"{folder} is not an exported matcher: {path.name} is missing "
-                                    f"(write one with `python -m dg_plugin.export CKPT {folder}`)")
-    config = json.loads(config_path.read_text())
+    config_path = folder / CONFIG_FILE
+    config, state_dict = load_folder_weights(folder)
     format_version = config.get("format_version", FORMAT_VERSION)
     if not isinstance(format_version, int) or format_version > FORMAT_VERSION:
         raise ValueError(f"{config_path} has format_version {format_version!r} but this "
@@ -146,7 +142,7 @@ def _from_folder(folder: Path, overrides: Mapping[str, Any]) -> "PairMatcher":
         raise ValueError(f"{config_path} does not name its matcher (key 'matcher')")
     conf = dict(config.get("matcher_conf") or {})
     conf.update(overrides)
-    matcher = _build(config["matcher"], conf, load_file(str(weights_path)),
+    matcher = _build(config["matcher"], conf, state_dict,
                      config.get("dg_plugin_version"), str(folder))
     stored_dim = config.get("descriptor_dim")
     if stored_dim is not None and matcher.descriptor_dim not in (None, stored_dim):

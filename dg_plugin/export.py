@@ -6,7 +6,9 @@
 
 ``config.json`` holds ``matcher`` (zoo name), ``matcher_conf`` (constructor arguments),
 ``descriptor_dim`` (size of the input descriptors the matcher expects; null = any),
-``dg_plugin_version`` and ``format_version``. ``dg_plugin.load_matcher(folder)`` reads it back.
+``dg_plugin_version``, ``format_version``, ``sha256`` (of ``model.safetensors``; checked on
+every load) and, with ``--revision``, the model ``revision``. ``dg_plugin.load_matcher(folder)``
+reads it back.
 
 ``--onnx`` also writes an ONNX graph with dynamic keypoint counts (``pip install -e .[onnx]``):
 
@@ -21,6 +23,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 from pathlib import Path
 from typing import Any, Sequence
@@ -34,13 +37,14 @@ from dg_plugin.io import write_atomic
 
 
 def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,
-                   onnx: bool = False) -> Path:
+                   onnx: bool = False, revision: str | None = None) -> Path:
     """Write ``model.safetensors`` and ``config.json`` (and ONNX files) for a matcher.
 
     Args:
         source: a checkpoint, an exported folder, a zoo name, or a loaded :class:`PairMatcher`.
         out_dir: the folder to write (created).
         onnx: also export the ONNX graph (see the module docstring); needs ``onnx``.
+        revision: the model revision to record (``"v4"``); None records none.
 
     Returns:
         ``out_dir`` as a Path.
@@ -52,8 +56,9 @@ def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,
     out_dir.mkdir(parents=True, exist_ok=True)
     state_dict = {key: value.detach().cpu().contiguous()
                   for key, value in matcher.matcher.state_dict().items()}
-    write_atomic(out_dir / WEIGHTS_FILE, save(state_dict, metadata={
-        "matcher": matcher.name, "dg_plugin_version": dg_plugin.__version__}))
+    weights = save(state_dict, metadata={"matcher": matcher.name,
+                                         "dg_plugin_version": dg_plugin.__version__})
+    write_atomic(out_dir / WEIGHTS_FILE, weights)
     config = {
         "matcher": matcher.name,
         "matcher_conf": matcher.conf,
@@ -61,7 +66,10 @@ def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,
         "dg_plugin_version": dg_plugin.__version__,
         "trained_with_dg_plugin_version": matcher.version,
         "format_version": FORMAT_VERSION,
+        "sha256": hashlib.sha256(weights).hexdigest(),
     }
+    if revision is not None:
+        config["revision"] = revision
     write_atomic(out_dir / CONFIG_FILE, json.dumps(config, indent=2) + "\n")
     if onnx:
         export_onnx(matcher, out_dir)
@@ -131,8 +139,11 @@ def main(argv: Sequence[str] | None = None) -> Any:
     parser.add_argument("out_dir", help="folder to write model.safetensors and config.json into")
     parser.add_argument("--onnx", action="store_true",
                         help="also write the ONNX graph (DynamicGlue: dynamicglue.onnx)")
+    parser.add_argument("--revision", default=None,
+                        help="model revision recorded in config.json (e.g. v4)")
     args = parser.parse_args(argv)
-    out_dir = export_matcher(args.checkpoint, args.out_dir, onnx=args.onnx)
+    out_dir = export_matcher(args.checkpoint, args.out_dir, onnx=args.onnx,
+                             revision=args.revision)
     print(f"exported {args.checkpoint} to {out_dir}")
     return out_dir
 

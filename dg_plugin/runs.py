@@ -1,13 +1,21 @@
-"""Train and test a zoo matcher: ``python train.py model=dynamicglue data=points``.
+"""What the entry points share: composing configs, building trainers, training and evaluating.
 
-``train(cfg)`` is a plain function that tests and sweepers call directly; ``main`` is the Hydra
-wrapper around it. Multirun comparisons: ``python train.py -m model=mnn,dynamicglue``.
+``train(cfg)`` (``dg-train``, ``python train.py``) fits and tests a configured matcher;
+``evaluate(cfg)`` (``dg-eval``, ``python eval.py``) tests one with its weights (a checkpoint,
+a training run or multirun folder, or pretrained weights). Both are plain functions that tests
+and tools call with a composed config (:func:`compose_config`).
+
+The configs (``conf/``), datamodules and callbacks are the Hydra application around the
+library: in a checkout they are the top-level folders, in an installed wheel they live under
+``dg_plugin/_app/``. :func:`app_root` finds them and :func:`use_app` puts them on ``sys.path``
+(what ``python train.py`` does for a checkout) before a config that names them is instantiated.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +25,32 @@ from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger(__name__)
 
+MATCHER_CONF_PREFIX = "model.matcher_conf."
+
+
+def app_root() -> Path:
+    """The folder that holds ``conf/``, ``datamodules/`` and ``callbacks/``: the checkout's root,
+    or ``dg_plugin/_app`` of an installed wheel."""
+    package = Path(__file__).resolve().parent
+    for root in (package / "_app", package.parent):
+        if (root / "conf" / "train.yaml").is_file():
+            return root
+    raise FileNotFoundError(f"no conf/train.yaml in {package / '_app'} or {package.parent}: "
+                            f"dg_plugin is installed without its configs")
+
+
+def conf_dir() -> Path:
+    """The Hydra config folder (``<app_root>/conf``)."""
+    return app_root() / "conf"
+
+
+def use_app() -> Path:
+    """Put :func:`app_root` first on ``sys.path`` (``datamodules``, ``callbacks`` importable) and
+    return it; the dg-* commands call this before Hydra instantiates anything."""
+    root = str(app_root())
+    if root not in sys.path:
+        sys.path.insert(0, root)
+    return Path(root)
 
 def register_resolvers() -> None:
     """OmegaConf resolvers used by conf/ (idempotent)."""
@@ -32,8 +66,8 @@ def compose_config(config_name: str, overrides: list[str] | tuple[str, ...] = ()
     from hydra.core.hydra_config import HydraConfig
 
     register_resolvers()
-    conf_dir = Path(__file__).resolve().parent / "conf"
-    with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):
+    use_app()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = compose(config_name=config_name, overrides=list(overrides),
                       return_hydra_config=True)
     HydraConfig.instance().set_config(cfg)
@@ -141,6 +175,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
         Every metric the trainer logged (``train/...``, ``val/...``, ``test/...``) as floats.
     """
     register_resolvers()
+    use_app()
     if cfg.get("seed") is not None:
         L.seed_everything(cfg.seed, workers=True)
     cfg = apply_model_overrides(cfg)
@@ -182,11 +217,150 @@ def train(cfg: DictConfig) -> dict[str, float]:
     return metrics
 
 
-@hydra.main(version_base="1.3", config_path="conf", config_name="train")
-def main(cfg: DictConfig) -> float | None:
-    metrics = train(cfg)
-    return metrics.get(cfg.get("optimized_metric"))
+# Evaluation -----------------------------------------------------------------------------------
 
 
-if __name__ == "__main__":
-    main()
+def best_checkpoint(run_dir: Path) -> Path | None:
+    """The checkpoint of a training run folder: its best ``checkpoints/*.ckpt``, else last.ckpt."""
+    folder = run_dir / "checkpoints"
+    if not folder.is_dir():
+        return None
+    best = sorted((p for p in folder.glob("*.ckpt") if p.name != "last.ckpt"),
+                  key=lambda p: p.stat().st_mtime)
+    if len(best) > 1:
+        # save_top_k=1 keeps one per run; more are left over from an earlier run in the folder.
+        log.warning("%s holds %d best checkpoints; using the newest, %s", folder, len(best),
+                    best[-1].name)
+    if best:
+        return best[-1]
+    last = folder / "last.ckpt"
+    return last if last.is_file() else None
+
+
+def resolve_checkpoint(ckpt_path: str | Path | None, model: str) -> Path | None:
+    """The checkpoint file that ``ckpt_path`` names for ``model`` (see ``conf/eval.yaml``).
+
+    Args:
+        ckpt_path: None, a ``.ckpt`` file, a training run folder (with ``checkpoints/``) or a
+            training multirun folder whose job folders are named ``<job>_<model>``.
+        model: the ``model=`` choice of this run, used to find its job in a multirun folder.
+
+    Raises:
+        FileNotFoundError: nothing usable at ``ckpt_path`` (the message says what was looked for).
+    """
+    if ckpt_path is None:
+        return None
+    path = Path(ckpt_path)
+    if path.is_file():
+        return path
+    if not path.is_dir():
+        raise FileNotFoundError(f"ckpt_path {path} does not exist")
+    found = best_checkpoint(path)
+    if found is not None:
+        return found
+    jobs = sorted(p for p in path.iterdir() if p.is_dir() and p.name.split("_", 1)[-1] == model
+                  and p.name.split("_", 1)[0].isdigit())
+    checkpoints = [c for c in (best_checkpoint(job) for job in jobs) if c is not None]
+    if len(checkpoints) == 1:
+        return checkpoints[0]
+    if len(checkpoints) > 1:
+        raise FileNotFoundError(f"{path} holds {len(checkpoints)} jobs of model {model} with "
+                                f"checkpoints ({', '.join(str(c) for c in checkpoints)}); pass "
+                                f"ckpt_path=<one of them>")
+    raise FileNotFoundError(f"ckpt_path {path} is a folder without checkpoints/ and without a "
+                            f"job folder <n>_{model}/checkpoints/ (a training multirun of "
+                            f"model={model})")
+
+
+def explicit_matcher_conf(cfg: DictConfig) -> dict[str, Any]:
+    """``model.matcher_conf.<key>=...`` given on the command line, with their composed values.
+
+    They are applied on top of the checkpoint's stored config (inference settings such as
+    ``filter_threshold``); every other key comes from the checkpoint.
+    """
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return {}
+    keys = set()
+    for override in HydraConfig.get().overrides.task:
+        key = override.split("=", 1)[0].lstrip("+~")
+        if key.startswith(MATCHER_CONF_PREFIX):
+            keys.add(key[len(MATCHER_CONF_PREFIX):].split(".", 1)[0])
+    conf = OmegaConf.to_container(cfg.model.get("matcher_conf") or {}, resolve=True)
+    return {key: conf[key] for key in sorted(keys) if key in conf}
+
+
+def load_module(cfg: DictConfig, ckpt_path: str | Path | None) -> L.LightningModule:
+    """The MatcherModule to test: from ``cfg.model``, or built from the checkpoint's config.
+
+    ``ckpt_path`` is resolved with :func:`resolve_checkpoint` for a learned matcher only; a
+    baseline ignores it (so one ``ckpt_path`` can serve a sweep over baselines and learned models).
+    A learned matcher built with pretrained ``weights`` (``model=lightglue_pretrained``) runs
+    with them when no checkpoint is given.
+
+    A checkpoint is read through :func:`dg_plugin.api.load_matcher` (``weights_only=True``;
+    unsafe pickles and mismatched architectures are refused with the offending keys). Its
+    stored ``matcher_conf`` wins over ``cfg.model.matcher_conf``, except for keys given
+    explicitly on the command line.
+
+    Raises:
+        ValueError: a learned matcher without a checkpoint or pretrained weights, or a
+            checkpoint of another matcher.
+    """
+    from dg_plugin.api import load_matcher
+    from dg_plugin.lit_module import MatcherModule
+
+    name = model_choice(cfg)
+    module = hydra.utils.instantiate(cfg.model, _convert_="all")
+    trainable = bool(getattr(module, "trainable", True))
+    if not trainable:
+        if ckpt_path is not None:
+            log.warning("model=%s has no weights; ignoring ckpt_path %s", name, ckpt_path)
+        return module
+    checkpoint = resolve_checkpoint(ckpt_path, name)
+    if checkpoint is None:
+        pretrained = getattr(module.matcher, "weights", None)
+        if pretrained is not None:  # e.g. model=lightglue_pretrained: the authors' weights
+            log.info("model=%s: the pretrained %r weights, no checkpoint", name, pretrained)
+            return module
+        if trainable:
+            raise ValueError(
+                f"model={name} is a learned matcher and got no weights for it: pass "
+                f"ckpt_path=<.ckpt | training run folder | training multirun folder> or "
+                f"ckpts.{name}=<checkpoint>; baselines such as model=mnn need none")
+    overrides = explicit_matcher_conf(cfg)
+    loaded = load_matcher(checkpoint, **overrides)
+    expected = cfg.model.get("matcher")
+    if expected is not None and loaded.name != expected:
+        raise ValueError(f"checkpoint {checkpoint} holds matcher {loaded.name!r} but "
+                         f"model={name} builds {expected!r}")
+    module = MatcherModule(matcher=loaded.name, matcher_conf=loaded.conf)
+    module.matcher.load_state_dict(loaded.matcher.state_dict(), strict=True)
+    module.checkpoint_path = str(checkpoint)
+    log.info("Loaded %s weights from %s (matcher_conf %s)", loaded.name, checkpoint, loaded.conf)
+    return module
+
+
+def evaluate(cfg: DictConfig) -> dict[str, float]:
+    """Test the configured matcher on the test split of ``cfg.data``.
+
+    Returns:
+        Every metric the test loop logged (``test/...``) as floats.
+    """
+    register_resolvers()
+    use_app()
+    if cfg.get("seed") is not None:
+        L.seed_everything(cfg.seed, workers=True)
+    cfg = apply_model_overrides(cfg)
+    module = load_module(cfg, cfg.get("ckpt_path"))
+    log.info("Instantiating datamodule <%s>", cfg.data._target_)
+    datamodule: L.LightningDataModule = hydra.utils.instantiate(cfg.data, _convert_="all")
+    callbacks = instantiate_group(cfg.get("callbacks"))
+    loggers = instantiate_group(cfg.get("logger"))
+    trainer = make_trainer(cfg, callbacks, loggers)
+    for logger in loggers:
+        logger.log_hyperparams({**OmegaConf.to_container(cfg, resolve=True),
+                                "checkpoint": getattr(module, "checkpoint_path", None)})
+    trainer.test(model=module, datamodule=datamodule)
+    return {k: float(v) for k, v in trainer.callback_metrics.items()}

@@ -187,6 +187,40 @@ def draw_predictions(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndar
     return canvas
 
 
+def draw_matches(image0: np.ndarray, image1: np.ndarray, keypoints0: np.ndarray,
+                 keypoints1: np.ndarray, matches: np.ndarray,
+                 scores: np.ndarray | None = None) -> np.ndarray:
+    """Matches of a pair without labels as ``(H, W0 + GAP + W1, 3)`` uint8 BGR (``dg-match``).
+
+    Every keypoint is a small dot; each match a line whose colour runs from red (score 0) to
+    green (score 1), all green without ``scores``.
+
+    Args:
+        image0, image1: ``(H, W)`` uint8 grey.
+        keypoints0, keypoints1: ``(N, 2)`` / ``(M, 2)`` pixels (x, y).
+        matches: ``(K, 2)`` index pairs into keypoints0, keypoints1.
+        scores: ``(K,)`` matching scores in [0, 1], or None.
+    """
+    import cv2
+
+    matches = np.asarray(matches, np.int64).reshape(-1, 2)
+    weights = np.ones(len(matches)) if scores is None else np.clip(np.asarray(scores, float),
+                                                                   0.0, 1.0)
+    canvas, shifts = _side_by_side(image0, image1)
+    for keypoints, shift in zip((keypoints0, keypoints1), shifts):
+        points = np.asarray(keypoints, np.float64).reshape(-1, 2) + shift
+        for x, y in np.round(points).astype(int):
+            cv2.circle(canvas, (int(x), int(y)), 1, UNLABELLED, -1)
+    for (i, j), weight in zip(matches, weights):
+        colour = (0, int(round(255 * weight)), int(round(255 * (1.0 - weight))))
+        start = tuple(int(v) for v in np.round(np.asarray(keypoints0[i], float)))
+        end = tuple(int(v) for v in np.round(np.asarray(keypoints1[j], float) + shifts[1]))
+        cv2.line(canvas, start, end, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, start, 2, colour, -1)
+        cv2.circle(canvas, end, 2, colour, -1)
+    return canvas
+
+
 def predict_matches(data: dict[str, Any], source: str) -> np.ndarray:
     """``(K, 2)`` matches of :func:`dg_plugin.load_matcher` (a name or a checkpoint) on a pair."""
     import torch

@@ -120,12 +120,15 @@ def compose_cfg(tmp_path: Path):
 
 @pytest.fixture(scope="session")
 def load_tool():
-    """``load_tool("name")``: ``tools/<name>.py`` imported as a module (the tools are scripts,
-    not a package)."""
+    """``load_tool("name")``: ``tools/<job>/<name>.py`` imported as a module (the tools are
+    scripts, not a package)."""
     import importlib.util
 
     def load(name: str):
-        spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
+        paths = sorted(ROOT.glob(f"tools/*/{name}.py"))
+        if len(paths) != 1:
+            raise FileNotFoundError(f"expected one tools/*/{name}.py, found {paths}")
+        spec = importlib.util.spec_from_file_location(name, paths[0])
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
         return module

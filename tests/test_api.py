@@ -252,7 +252,7 @@ def test_match_pair_example_recovers_the_pose_of_street_frames(tmp_path):
     assert picture is not None and picture.shape == (320, 1280, 3)
 
 
-# The committed tiny model (tools/make_tiny_model.py) ------------------------------------------
+# The committed tiny model (tools/fixtures/make_tiny_model.py) ------------------------------------------
 
 TINY = ROOT / "tests" / "fixtures" / "tiny_dynamicglue"
 

@@ -274,7 +274,7 @@ def test_checkpoint_of_another_architecture_names_the_mismatch(tmp_path):
 
 def test_train_with_a_checkpoint_of_another_architecture_names_the_mismatch(compose_cfg,
                                                                             tmp_path):
-    from train import train
+    from dg_plugin.runs import train
 
     path = tmp_path / "other.ckpt"
     _save_checkpoint(MatcherModule("dynamicglue", {**SMALL, "input_dim": 256}), path)
@@ -299,7 +299,7 @@ class _WritesMarker:
 
 
 def test_checkpoint_whose_pickle_runs_code_is_refused(compose_cfg, tmp_path, monkeypatch):
-    from train import train
+    from dg_plugin.runs import train
 
     marker = tmp_path / "pwned"
     path = tmp_path / "evil.ckpt"

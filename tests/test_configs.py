@@ -62,7 +62,7 @@ def test_every_option_of_the_group_composes(compose_cfg, group):
 
 
 def test_wandb_logger_is_offline_without_api_key(compose_cfg, monkeypatch, tmp_path: Path):
-    from train import register_resolvers
+    from dg_plugin.runs import register_resolvers
 
     register_resolvers()
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
@@ -74,7 +74,7 @@ def test_wandb_logger_is_offline_without_api_key(compose_cfg, monkeypatch, tmp_p
 
 
 def test_model_overrides_give_each_swept_model_its_own_size(compose_cfg):
-    from train import apply_model_overrides
+    from dg_plugin.runs import apply_model_overrides
 
     cfg = apply_model_overrides(compose_cfg(["experiment=zoo_street_small",
                                              "model=dynamicglue_no_time"]))

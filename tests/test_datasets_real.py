@@ -105,14 +105,14 @@ def make_4seasons_tree(root: Path, num_frames: int, names: tuple[str, ...] = (RE
 
 
 def _train(overrides: list[str], tmp_path: Path) -> dict:
-    import train
+    from dg_plugin.runs import train
     from tests.conftest import compose_train, small_model_overrides
 
     cfg = compose_train(small_model_overrides("dynamicglue") + [
         "trainer=cpu", "debug=fast_dev_run", f"paths.cache_dir={tmp_path / 'cache'}",
         "model.matcher_conf.input_dim=128", "features.max_keypoints=256",
         "data.batch_size=2"] + overrides, tmp_path / "run")
-    return train.train(cfg)
+    return train(cfg)
 
 
 @pytest.fixture(scope="module")

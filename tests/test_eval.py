@@ -15,9 +15,9 @@ from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig
 
 from dg_plugin.metrics import pose_auc
-from eval import evaluate, load_module, resolve_checkpoint
+from dg_plugin.runs import evaluate, load_module, resolve_checkpoint
 from tests.conftest import ROOT, SMALL_DATA, SMALL_DG, compose_config, compose_train
-from train import train
+from dg_plugin.runs import train
 
 EVAL_DATA = ["data=points", "data.num_test=8", "data.batch_size=4", "data.num_points=60"]
 

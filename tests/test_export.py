@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import torch
@@ -67,7 +68,8 @@ def test_folder_of_a_newer_format_is_refused_with_both_versions(exported, tmp_pa
     config["format_version"] = 2
     (tmp_path / "config.json").write_text(json.dumps(config))
     (tmp_path / "model.safetensors").write_bytes((exported / "model.safetensors").read_bytes())
-    with pytest.raises(ValueError, match=r"format_version 2 but this dg_plugin \(0\.1\.0\) "
+    version = re.escape(dg_plugin.__version__)
+    with pytest.raises(ValueError, match=rf"format_version 2 but this dg_plugin \({version}\) "
                                          r"reads format_version <= 1"):
         dg_plugin.load_matcher(tmp_path)
 

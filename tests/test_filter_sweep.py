@@ -1,4 +1,4 @@
-"""tools/filter_sweep.py: the offline filter against a brute-force one and the model's own."""
+"""tools/analysis/filter_sweep.py: the offline filter against a brute-force one and the model's own."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""tools/kmov_by_motion.py: image motion and its distance to the epipolar line, by geometry."""
+"""tools/analysis/kmov_by_motion.py: image motion and its distance to the epipolar line, by geometry."""
 
 from __future__ import annotations
 

@@ -253,10 +253,10 @@ def test_truncated_weights_file_is_refused_with_its_name(tmp_path, monkeypatch):
 def test_configs_fine_tune_from_the_weights_and_eval_vo_accept_them(tmp_path):
     import hydra
 
-    from eval import load_module
+    from dg_plugin.runs import load_module
     from tests.conftest import compose_config, compose_train
     from tests.test_vo_script import compose_vo
-    from vo import build_matcher
+    from dg_plugin.vo.run import build_matcher
 
     cfg = compose_train(["model=lightglue_pretrained", "data=street", "features=disk"], tmp_path)
     assert cfg.model.matcher_conf.input_dim == 128 and 1e-5 <= cfg.model.optimizer.lr <= 1e-4

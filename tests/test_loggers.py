@@ -16,7 +16,7 @@ from callbacks.checkpoint import MatchingCheckpoint
 from callbacks.matching_metrics import MatchingMetrics
 from tests.conftest import SMALL_DATA
 from tests.test_eval import compose_eval
-from train import instantiate_group, train
+from dg_plugin.runs import instantiate_group, train
 
 
 def test_csv_is_the_default_logger_and_rich_shows_progress(compose_cfg, tmp_path):
@@ -192,7 +192,7 @@ def test_early_stopping_is_available_through_config(compose_cfg):
 
 
 def test_disabling_the_progress_bar_drops_the_rich_callback(compose_cfg):
-    from train import make_trainer
+    from dg_plugin.runs import make_trainer
 
     cfg = compose_cfg(["+trainer.enable_progress_bar=false"])
     trainer = make_trainer(cfg, instantiate_group(cfg.callbacks), [])

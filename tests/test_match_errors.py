@@ -1,4 +1,4 @@
-"""tools/match_errors.py: wrong homography matches by error and by cause, hand-computed."""
+"""tools/analysis/match_errors.py: wrong homography matches by error and by cause, hand-computed."""
 
 from __future__ import annotations
 

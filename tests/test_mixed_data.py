@@ -93,7 +93,7 @@ def test_batches_come_whole_from_each_datamodule():
 
 
 def test_the_config_composes_street_with_photographs(tmp_path):
-    from train import compose_config
+    from dg_plugin.runs import compose_config
 
     cfg = compose_config("train", ["data=mixed", "features=disk", "model=dynamicglue_cpu",
                                    f"paths.cache_dir={tmp_path}",

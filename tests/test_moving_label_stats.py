@@ -1,4 +1,4 @@
-"""tools/moving_label_stats.py: the counts of one label file, by hand."""
+"""tools/analysis/moving_label_stats.py: the counts of one label file, by hand."""
 
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import CONF_DIR, SMALL_DATA, SMALL_DG, small_model_overrides
-from train import train
+from dg_plugin.runs import train
 
 # Full-size pretrained architectures (they cannot shrink): lightglue_pretrained runs in the
 # default suite; lightglue_finetune is the same config under another name and LighterGlue the
@@ -97,7 +97,7 @@ def test_init_from_copies_weights_and_starts_a_new_run(compose_cfg, tmp_path):
     import torch
 
     from dg_plugin.api import ArchitectureMismatchError
-    from train import init_weights
+    from dg_plugin.runs import init_weights
 
     overrides = ["model=dynamicglue"] + SMALL_DG + SMALL_DATA + ["test=false"]
     train(compose_cfg(overrides + ["trainer.max_epochs=1"]))

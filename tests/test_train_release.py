@@ -1,4 +1,4 @@
-"""tools/train_release.py: the stages chain by init_from, resume from last.ckpt, skip when done."""
+"""tools/release/train_release.py: the stages chain by init_from, resume from last.ckpt, skip when done."""
 
 from __future__ import annotations
 

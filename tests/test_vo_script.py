@@ -39,7 +39,7 @@ def compose_vo(overrides: list[str], tmp_path: Path):
 
 @pytest.fixture(scope="module")
 def mnn_run(tmp_path_factory):
-    from vo import vo
+    from dg_plugin.vo.run import vo
 
     tmp_path = tmp_path_factory.mktemp("vo")
     cfg = compose_vo(["model=mnn"] + SMALL, tmp_path)
@@ -81,7 +81,7 @@ def cfg_sequences(cfg):
 
 
 def test_learned_matcher_without_checkpoint_is_refused_with_the_fix(tmp_path):
-    from vo import vo
+    from dg_plugin.vo.run import vo
 
     with pytest.raises(ValueError, match="ckpts.lightglue"):
         vo(compose_vo(["model=lightglue"] + SMALL, tmp_path))
@@ -90,7 +90,7 @@ def test_learned_matcher_without_checkpoint_is_refused_with_the_fix(tmp_path):
 
 
 def test_comparison_table_has_one_row_per_sequence_and_model(mnn_run, tmp_path):
-    from vo import write_comparison
+    from dg_plugin.vo.run import write_comparison
 
     report, _, _ = mnn_run
     other = copy.deepcopy(report)
@@ -122,7 +122,7 @@ def test_multirun_writes_the_comparison_in_the_sweep_folder(tmp_path):
 
 
 def test_checkpoints_resolve_from_ckpts_or_a_training_sweep(tmp_path):
-    from vo import checkpoint_for
+    from dg_plugin.vo.run import checkpoint_for
 
     sweep = tmp_path / "train_sweep"
     for job in ("0_lightglue", "1_dynamicglue"):
@@ -136,7 +136,7 @@ def test_checkpoints_resolve_from_ckpts_or_a_training_sweep(tmp_path):
 
 
 def test_descriptor_size_mismatch_is_named_before_running(mnn_run, tmp_path):
-    from vo import vo
+    from dg_plugin.vo.run import vo
 
     cfg = compose_vo(["model=lightglue", "allow_untrained=true", "model.matcher_conf.input_dim=64",
                       "model.matcher_conf.descriptor_dim=32", "model.matcher_conf.n_layers=1",
@@ -148,7 +148,7 @@ def test_descriptor_size_mismatch_is_named_before_running(mnn_run, tmp_path):
 
 
 def test_max_frames_and_matcher_overrides(mnn_run, tmp_path):
-    from vo import build_matcher, vo
+    from dg_plugin.vo.run import build_matcher, vo
 
     cfg = compose_vo(["model=mnn", "max_frames=3", "matcher_overrides={ratio_threshold: 0.9}"]
                      + SMALL, tmp_path)
@@ -164,7 +164,7 @@ def test_max_frames_and_matcher_overrides(mnn_run, tmp_path):
 def test_command_line_matcher_conf_beats_the_checkpoint_as_in_eval(tmp_path):
     # Session 8: vo.py with a checkpoint ignored model.matcher_conf.filter_threshold=..., which
     # eval.py applies, so a threshold sweep over both gave VO numbers of the stored threshold.
-    from vo import build_matcher
+    from dg_plugin.vo.run import build_matcher
 
     tiny = ROOT / "tests" / "fixtures" / "tiny_dynamicglue"  # an exported model
     stored = json.loads((tiny / "config.json").read_text())["matcher_conf"]["filter_threshold"]

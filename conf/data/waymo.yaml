@@ -1,5 +1,5 @@
 # Waymo Open Perception (evaluation data of the paper): segments converted with
-# `python tools/waymo_convert.py <segments>.tfrecord --out <root>/validation` (needs
+# `dg-waymo-convert <segments>.tfrecord --out <root>/validation` (needs
 # waymo-open-dataset, not a dependency). Front camera, LiDAR depth, moving flags from 3D boxes.
 #   python train.py data=waymo data.root=/data/waymo_dg train=false ckpt_path=<ckpt>
 _target_: datamodules.waymo.WaymoDataModule

@@ -1,5 +1,5 @@
 # @package _global_
-# Stage 2 of the release recipe of `dynamicglue-disk` (docs/models.md; tools/train_release.py):
+# Stage 2 of the release recipe of `dynamicglue-disk` (docs/models.md; tools/release/train_release.py):
 # from the homography stages' best weights, DynamicGlue learns the street scenes' epipolar and
 # time edge features and to refuse keypoints on moving objects (labels of datamodules/street.py).
 #   python train.py experiment=release_disk_street init_from=logs/release/disk/1b_wallpapers/checkpoints/<best>.ckpt

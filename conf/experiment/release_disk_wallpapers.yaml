@@ -1,7 +1,7 @@
 # @package _global_
-# Stage 1b of the release recipe of `dynamicglue-disk` (docs/models.md; tools/train_release.py):
+# Stage 1b of the release recipe of `dynamicglue-disk` (docs/models.md; tools/release/train_release.py):
 # from stage 1's best weights (init_from), more homography training with 16 more real
-# photographs, from Debian's wallpaper packages (python tools/fetch_photos.py, a setup step
+# photographs, from Debian's wallpaper packages (python tools/release/fetch_photos.py, a setup step
 # that apt-get downloads mate-backgrounds and plasma-workspace-wallpapers), added to the train
 # split only: val and test stay scikit-image's, as in stage 1. 28 train photographs, one view
 # group of 10 views each: 280 DISK extractions give 1260 pairs.

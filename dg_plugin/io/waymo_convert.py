@@ -1,6 +1,6 @@
 """Convert Waymo Open Perception TFRecord segments into the layout ``data=waymo`` reads.
 
-    python tools/waymo_convert.py /data/waymo/validation/*.tfrecord --out /data/waymo_dg/validation
+    dg-waymo-convert /data/waymo/validation/*.tfrecord --out /data/waymo_dg/validation
 
 Needs ``waymo-open-dataset`` (and TensorFlow), imported only when this script runs; the project
 does not depend on it. Per segment it writes (``docs/datasets.md``)::

@@ -268,9 +268,9 @@ class DynamicGlue(Matcher):
         self.moving_loss_weight = float(moving_loss_weight)
         if weights is not None:
             from dg_plugin.api import check_state_dict
-            from safetensors.torch import load_file
+            from dg_plugin.weights import load_folder_weights
 
-            state_dict = load_file(str(shipped_folder(weights) / "model.safetensors"))
+            _, state_dict = load_folder_weights(shipped_folder(weights))
             check_state_dict(self, state_dict, SHIPPED[weights], shipped_conf(weights))
             self.load_state_dict(state_dict, strict=True)
 

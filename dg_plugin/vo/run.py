@@ -1,4 +1,4 @@
-"""Stereo visual odometry with a zoo matcher: ``python vo.py model=mnn data=street``.
+"""Stereo visual odometry with a zoo matcher: ``dg-vo model=mnn data=street`` (``python vo.py``).
 
 For every sequence of ``datamodule.raw_sequences(split)`` (the graded street VO sequences for
 ``data=street``), runs :class:`dg_plugin.vo.StereoVO` with the configured features, matcher and
@@ -92,7 +92,7 @@ def build_matcher(cfg: DictConfig, name: str) -> tuple[Any, str | None]:
     ckpt = checkpoint_for(cfg, name)
     overrides = _plain(cfg.get("matcher_overrides"))
     if ckpt is not None:
-        from eval import explicit_matcher_conf
+        from dg_plugin.runs import explicit_matcher_conf
 
         # as in eval.py: model.matcher_conf.<key>=... on the command line beats the checkpoint's
         overrides = {**explicit_matcher_conf(cfg), **overrides}
@@ -207,7 +207,10 @@ def vo(cfg: DictConfig) -> dict[str, Any]:
     from dg_plugin.io import write_atomic
     from dg_plugin.vo import StereoVO, VOConfig
     from dg_plugin.vo.metrics import align_trajectory, write_trajectory
+    from dg_plugin.runs import use_app
     from dg_plugin.vo.plots import draw_rpe, draw_trajectories
+
+    use_app()
 
     name = model_name(cfg)
     output_dir = Path(cfg.paths.output_dir)
@@ -346,13 +349,3 @@ def write_comparison(sweep_dir: str | Path, baseline: str = "mnn") -> Path:
     path = sweep_dir / COMPARISON_FILE
     write_atomic(path, "\n".join(lines) + "\n")
     return path
-
-
-@hydra.main(version_base="1.3", config_path="conf", config_name="vo")
-def main(cfg: DictConfig) -> float | None:
-    report = vo(cfg)
-    return report["summary"]["ate_4dof_rmse_mean"]
-
-
-if __name__ == "__main__":
-    main()

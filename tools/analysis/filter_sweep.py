@@ -2,16 +2,16 @@
 
 ::
 
-    python tools/filter_sweep.py --data street          # dynamicglue_disk, stage 2's validation set
-    python tools/filter_sweep.py --data homography --thresholds 0.1,0.5 --matchability 0,0.6
-    python tools/filter_sweep.py --model dynamicglue_cpu --arg ckpt_path=<stage 2 checkpoint>
+    python tools/analysis/filter_sweep.py --data street          # dynamicglue_disk, stage 2's validation set
+    python tools/analysis/filter_sweep.py --data homography --thresholds 0.1,0.5 --matchability 0,0.6
+    python tools/analysis/filter_sweep.py --model dynamicglue_cpu --arg ckpt_path=<stage 2 checkpoint>
 
 The shipped filter keeps a mutual-max pair ``(i, j)`` when ``P_ij > t``, where ``P_ij`` is the
 dual softmax times the matchability sigmoids ``sigma_i sigma_j``. This tool scores that filter
 and a second one on top, ``sigma_i sigma_j > m``: a keypoint's matchability alone (what the
 loss teaches moving keypoints to lower), apart from how sure the assignment is. Every
 ``(t, m)`` of the grid is scored by ``dg_plugin.metrics`` from the same ``log_assignment``,
-so the sweep costs one forward pass, not one per threshold like ``tools/tune_threshold.py``;
+so the sweep costs one forward pass, not one per threshold like ``tools/analysis/tune_threshold.py``;
 ``m = 0`` reproduces that tool's numbers. The test split is refused: an operating point is
 chosen on validation.
 
@@ -32,8 +32,8 @@ from typing import Any, Iterable, Sequence
 import torch
 from torch import Tensor
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # eval.py's model loading, dg_plugin from a checkout
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))  # dg_plugin from a checkout
 
 STREET_VALIDATION = ("data.num_val_sequences=4", "data.moving.epipolar_px=5.0",
                      "data.moving.mask_px=2.0")
@@ -78,8 +78,8 @@ def forward_split(overrides: Sequence[str]) -> list[tuple[dict[str, Any], list[T
     import hydra
 
     from dg_plugin.metrics import pair_slices
-    from eval import load_module
-    from train import apply_model_overrides, compose_config
+    from dg_plugin.runs import load_module
+    from dg_plugin.runs import apply_model_overrides, compose_config
 
     cfg = apply_model_overrides(compose_config("eval", overrides))
     module = load_module(cfg, cfg.get("ckpt_path")).eval()
@@ -110,7 +110,7 @@ def score(cached: Iterable[tuple[dict[str, Any], list[Tensor], list[Tensor], lis
 
 
 def table(data: str, rows: dict[tuple[float, float], dict[str, float]]) -> str:
-    """Markdown, one row per ``(t, m)``, the columns of ``tools/tune_threshold.py``."""
+    """Markdown, one row per ``(t, m)``, the columns of ``tools/analysis/tune_threshold.py``."""
     from tools.tune_threshold import COLUMNS, metric_cells
 
     columns = COLUMNS[data]

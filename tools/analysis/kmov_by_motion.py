@@ -2,8 +2,8 @@
 
 ::
 
-    python tools/kmov_by_motion.py                         # dynamicglue-disk vs lightglue-disk
-    python tools/kmov_by_motion.py --matchers dynamicglue-disk,lightglue-disk,mnn
+    python tools/analysis/kmov_by_motion.py                         # dynamicglue-disk vs lightglue-disk
+    python tools/analysis/kmov_by_motion.py --matchers dynamicglue-disk,lightglue-disk,mnn
 
 The metric K_mov (``dg_plugin.metrics``) counts a keypoint as moving when its instance moved
 more than 0.2 m in 3D between the two frames (renderer truth). Many such keypoints barely move
@@ -29,7 +29,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 BINS = (0.0, 1.0, 3.0, 10.0, float("inf"))
@@ -39,7 +39,7 @@ def street_test_pairs(overrides: Sequence[str]) -> list[tuple[Any, Any, Path]]:
     """``(sequence, pair, label file)`` of every temporal pair of the street test split."""
     import hydra
 
-    from train import compose_config
+    from dg_plugin.runs import compose_config
 
     cfg = compose_config("eval", ["data=street", "features=disk", *overrides])
     datamodule = hydra.utils.instantiate(cfg.data, _convert_="all")

@@ -2,10 +2,10 @@
 
 ::
 
-    python tools/match_errors.py                # dynamicglue_disk vs lightglue_pretrained
-    python tools/match_errors.py --models dynamicglue_disk,mnn --split val
-    python tools/match_errors.py --arg model.matcher_conf.filter_threshold=0.1
-    python tools/match_errors.py --overlap      # out-of-view keypoints: training vs test pairs
+    python tools/analysis/match_errors.py                # dynamicglue_disk vs lightglue_pretrained
+    python tools/analysis/match_errors.py --models dynamicglue_disk,mnn --split val
+    python tools/analysis/match_errors.py --arg model.matcher_conf.filter_threshold=0.1
+    python tools/analysis/match_errors.py --overlap      # out-of-view keypoints: training vs test pairs
 
 For every match of the homography pairs (``data=homography features=disk``, eval.py's model
 loading), the transfer error is the distance between the true warp ``H_0to1 x0`` and the
@@ -30,8 +30,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # eval.py's model loading, dg_plugin from a checkout
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))  # dg_plugin from a checkout
 
 ERROR_BINS = (3.0, 10.0, 30.0)  # px: correct < 3 <= near miss < 10 <= middle < 30 <= gross
 FIELDS = ("matches", "correct", "wrong", "near_miss", "middle", "gross", "out_of_view",
@@ -102,8 +102,8 @@ def split_breakdown(overrides: Sequence[str], split: str) -> dict[str, int]:
     import torch
 
     from dg_plugin.metrics import pair_slices
-    from eval import load_module
-    from train import apply_model_overrides, compose_config
+    from dg_plugin.runs import load_module
+    from dg_plugin.runs import apply_model_overrides, compose_config
 
     cfg = apply_model_overrides(compose_config("eval", ["data=homography", *overrides]))
     module = load_module(cfg, cfg.get("ckpt_path")).eval()
@@ -131,7 +131,7 @@ def out_of_view_shares(overrides: Sequence[str], split: str, max_pairs: int = 15
     image 0's keypoints whose true position lies outside image 1 (no partner at all)."""
     import hydra
 
-    from train import compose_config
+    from dg_plugin.runs import compose_config
 
     cfg = compose_config("train", ["data=homography", *overrides])
     datamodule = hydra.utils.instantiate(cfg.data, _convert_="all")

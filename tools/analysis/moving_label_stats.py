@@ -2,8 +2,8 @@
 
 ::
 
-    python tools/moving_label_stats.py experiment=release_disk_street
-    python tools/moving_label_stats.py experiment=release_disk_street data.moving.mask_px=null
+    python tools/analysis/moving_label_stats.py experiment=release_disk_street
+    python tools/analysis/moving_label_stats.py experiment=release_disk_street data.moving.mask_px=null
 
 Reads (and, where the cache lacks them, makes) the label files of the train and val splits of
 the composed ``train.yaml`` configuration and counts, over both images of every temporal pair,
@@ -30,7 +30,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 
@@ -90,7 +90,7 @@ def table(rows: dict[str, Counter]) -> str:
 def main(argv: Sequence[str] | None = None) -> dict[str, Counter]:
     import hydra
 
-    from train import compose_config
+    from dg_plugin.runs import compose_config
 
     overrides = list(sys.argv[1:] if argv is None else argv)
     cfg = compose_config("train", overrides)

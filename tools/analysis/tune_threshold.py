@@ -2,9 +2,9 @@
 
 ::
 
-    python tools/tune_threshold.py                                  # dynamicglue_disk, street + homography
-    python tools/tune_threshold.py --thresholds 0.05,0.1,0.2 --data street
-    python tools/tune_threshold.py --model dynamicglue_cpu --arg ckpt_path=logs/release/disk/2_street
+    python tools/analysis/tune_threshold.py                                  # dynamicglue_disk, street + homography
+    python tools/analysis/tune_threshold.py --thresholds 0.05,0.1,0.2 --data street
+    python tools/analysis/tune_threshold.py --model dynamicglue_cpu --arg ckpt_path=logs/release/disk/2_street
 
 Each (data, threshold) runs ``trainer.validate`` with the configuration of ``eval.py`` (the
 same model loading, ``features=disk`` by default) and the validation metrics of
@@ -21,8 +21,8 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # eval.py's model loading, dg_plugin from a checkout
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))  # dg_plugin from a checkout
 
 COLUMNS = {  # column -> (metric key, scale)
     "street": [("AUC@5", "auc@5", 100), ("AUC@20", "auc@20", 100), ("P", "precision", 100),
@@ -40,8 +40,8 @@ def validate(overrides: Sequence[str]) -> dict[str, float]:
     import lightning as L
 
     from callbacks.matching_metrics import MatchingMetrics
-    from eval import load_module
-    from train import apply_model_overrides, compose_config, make_trainer
+    from dg_plugin.runs import load_module
+    from dg_plugin.runs import apply_model_overrides, compose_config, make_trainer
 
     cfg = compose_config("eval", overrides)
     L.seed_everything(int(cfg.seed), workers=True)

@@ -2,7 +2,7 @@
 
 ::
 
-    python tools/draw_release_pictures.py [--out docs/img]
+    python tools/release/draw_release_pictures.py [--out docs/img]
 
 - ``release_street.png``: the street test pair (``data=street``, DISK 512 keypoints) with the most
   keypoints on moving objects; truly moving instances outlined in magenta; a match line is
@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 OPENCV_DATA = Path("/usr/share/doc/opencv-doc/examples/data")
 MATCHERS = (("LightGlue (authors' DISK weights)", "lightglue-disk"),
             ("DynamicGlue release (dynamicglue-disk)", "dynamicglue-disk"))
@@ -36,7 +36,7 @@ def compose(overrides: Sequence[str]) -> Any:
     import sys
 
     sys.path.insert(0, str(ROOT))
-    from train import compose_config
+    from dg_plugin.runs import compose_config
 
     return compose_config("eval", list(overrides))
 

@@ -2,9 +2,9 @@
 
 ::
 
-    python tools/fetch_photos.py                      # every set -> .cache/photos/<set>/
-    python tools/fetch_photos.py --sets wallpapers    # one set
-    python tools/fetch_photos.py --root DIR --deb-dir DIR_WITH_DEBS   # offline, from .deb files
+    python tools/release/fetch_photos.py                      # every set -> .cache/photos/<set>/
+    python tools/release/fetch_photos.py --sets wallpapers    # one set
+    python tools/release/fetch_photos.py --root DIR --deb-dir DIR_WITH_DEBS   # offline, from .deb files
 
 A setup step, like ``pip install``: ``apt-get download`` fetches a set's packages from the
 configured Debian mirror (no root needed), ``dpkg-deb -x`` unpacks them into a temporary folder,
@@ -47,7 +47,7 @@ import tempfile
 from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_ROOT = ROOT / ".cache" / "photos"
 
 MATE = ("Blinds", "Dune", "Garden", "GreenMeadow", "LadyBird", "RainDrops", "Wood",

@@ -2,9 +2,9 @@
 
 ::
 
-    python tools/release_gates.py                       # run the three comparisons, then tabulate
-    python tools/release_gates.py --no-run              # tabulate existing results
-    python tools/release_gates.py --candidate dynamicglue_cpu \
+    python tools/release/release_gates.py                       # run the three comparisons, then tabulate
+    python tools/release/release_gates.py --no-run              # tabulate existing results
+    python tools/release/release_gates.py --candidate dynamicglue_cpu \
         --candidate-arg ckpts.dynamicglue_cpu=logs/release/disk/1_homography   # another model
 
 Each comparison is one Hydra multirun of MNN, the authors' LightGlue (``lightglue_pretrained``,
@@ -35,7 +35,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BASELINE = "lightglue_pretrained"
 SEQUENCES = ("street_low", "street_medium", "street_high")
 

@@ -2,15 +2,15 @@
 
 ::
 
-    python tools/train_release.py                 # all stages, then export
-    python tools/train_release.py trainer=gpu     # extra Hydra overrides go to every stage
+    python tools/release/train_release.py                 # all stages, then export
+    python tools/release/train_release.py trainer=gpu     # extra Hydra overrides go to every stage
 
 Stages (``conf/experiment/release_disk_*.yaml``), each in a fixed run folder under
 ``logs/release/disk/``:
 
 1. ``release_disk_homography``: DISK keypoints of real photographs under random homographies;
 1b. ``release_disk_wallpapers``: the same with 16 more photographs (Debian's wallpaper
-   packages, ``python tools/fetch_photos.py``), initialised (``init_from``) from stage 1's best
+   packages, ``python tools/release/fetch_photos.py``), initialised (``init_from``) from stage 1's best
    checkpoint;
 2. ``release_disk_street``: rendered street scenes with moving objects, initialised from stage
    1b's best checkpoint.
@@ -33,8 +33,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # eval.py's checkpoint rule, dg_plugin from a checkout
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))  # dg_plugin from a checkout
 STAGES = (("1_homography", "release_disk_homography"), ("1b_wallpapers", "release_disk_wallpapers"),
           ("2_street", "release_disk_street"))
 DEFAULT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-disk"
@@ -50,9 +50,9 @@ def stage_dir(log_dir: Path, name: str) -> Path:
 
 def best_checkpoint(run_dir: Path) -> Path:
     """The stage's best checkpoint (eval.py's rule: the newest ``epoch_*.ckpt``, else last.ckpt)."""
-    from eval import _best_checkpoint
+    from dg_plugin.runs import best_checkpoint
 
-    best = _best_checkpoint(run_dir)
+    best = best_checkpoint(run_dir)
     if best is None:
         raise FileNotFoundError(f"no checkpoint below {run_dir / 'checkpoints'}; did the stage run?")
     return best
