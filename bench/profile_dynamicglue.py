@@ -24,6 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/bench.py, not the bench/ folder
 
 import bench  # noqa: E402
+import bench_inputs  # noqa: E402
+import bench_matchers  # noqa: E402
 
 STAGES = ("self_graph", "cross_graph", "layers", "head")
 
@@ -32,10 +34,10 @@ def profile_forward(n: int, variant: str, inputs: str, cache: Path, repeats: int
                     threads: int) -> tuple[dict[str, float], str]:
     """Milliseconds per call of each stage (and ``total``, ``other``) and the operator table."""
     torch.set_num_threads(threads)
-    model, run = bench.build_matcher("dynamicglue", variant,
-                                     bench.SIFT_DIM if inputs == "street" else bench.DESCRIPTOR_DIM)
+    model, run = bench_matchers.build_matcher("dynamicglue", variant,
+                                     bench_inputs.SIFT_DIM if inputs == "street" else bench_inputs.DESCRIPTOR_DIM)
     model.eval()
-    pair = bench.make_pair(n, 0, inputs, cache)
+    pair = bench_inputs.make_pair(n, 0, inputs, cache)
     with torch.inference_mode():
         run(pair)
         with profile(activities=[ProfilerActivity.CPU]) as prof:
