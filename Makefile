@@ -28,7 +28,7 @@ test-all: setup
 bench: setup
 	$(PY) bench/bench.py $(ARGS)
 
-# The shipped release model dynamicglue-disk (docs/models.md): the three stages, resumable, then
+# The shipped release model dynamicglue-disk (docs/models/dynamicglue-disk.md): the three stages, resumable, then
 # export into dg_plugin/pretrained/dynamicglue-disk. ARGS="trainer=gpu" on a GPU. First the
 # wallpaper photographs of stage 1b (apt-get download of two Debian packages; a setup step).
 release: setup

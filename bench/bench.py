@@ -37,7 +37,7 @@ table gives the counts). Timed: the authors' LightGlue on DISK (``lightglue-disk
 (always) and ours (``load_matcher("lightglue-disk")``, when the zoo has it), each in its shipped
 adaptive mode (depth_confidence 0.95, width_confidence 0.99) and at full depth (both -1), with
 its ``stop`` layer and keypoints kept; and DynamicGlue ``fast``: the shipped release model
-``dynamicglue-disk`` (128-d, 5 layer pairs, docs/models.md) unless ``--dynamicglue-weights``
+``dynamicglue-disk`` (128-d, 5 layer pairs, docs/models/dynamicglue-disk.md) unless ``--dynamicglue-weights``
 names other weights (``random``: the paper-size default architecture, random weights). A row
 whose first call takes more than ``--slow-call-s`` gets at most ``--slow-repeats`` timed
 calls. Ratios: LightGlue ms / DynamicGlue ms (kornia's LightGlue; > 1: DynamicGlue is faster).

@@ -9,7 +9,7 @@ defaults:
   - trainer: default      # default | cpu | gpu | ddp
   - paths: default
   - hydra: default
-  - experiment: null      # a preset overriding the above, e.g. experiment=dynamicglue_points
+  - experiment: null      # a preset overriding the above, e.g. experiment=release_disk_street
   - debug: null           # fast_dev_run | overfit
 
 task_name: train          # names the run folder under logs/

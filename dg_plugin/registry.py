@@ -31,7 +31,7 @@ _PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
     "lightglue-disk": ("lightglue", {"weights": "disk"}),
     "lightglue-aliked": ("lightglue", {"weights": "aliked"}),
     "lighterglue-xfeat": ("lightglue", {"weights": "xfeat"}),
-    # Ours, shipped in the package (docs/models.md): the architecture is read from the weights'
+    # Ours, shipped in the package (docs/models/dynamicglue-disk.md): the architecture is read from the weights'
     # config.json when the name is resolved (dg_plugin.models.dynamicglue.release_preset).
     "dynamicglue-disk": ("dynamicglue", {"weights": "disk"}),
 }

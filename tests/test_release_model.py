@@ -1,4 +1,4 @@
-"""The shipped release model ``dynamicglue-disk`` (docs/models.md): offline loading, stored
+"""The shipped release model ``dynamicglue-disk`` (docs/models/dynamicglue-disk.md): offline loading, stored
 matches on a fixed real input, geometry of those matches, the preset's argument rules."""
 
 from __future__ import annotations

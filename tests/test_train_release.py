@@ -80,7 +80,7 @@ def test_export_threshold_must_be_a_probability(tool, tmp_path, monkeypatch):
 
 
 def test_release_threshold_is_the_same_in_the_tool_the_weights_and_the_model_config(tool):
-    # three copies of one choice (docs/models.md "Threshold"): the export default, the shipped
+    # three copies of one choice (docs/models/dynamicglue-disk.md "Threshold"): the export default, the shipped
     # config.json, and model=dynamicglue_disk (whose key lets eval.py / vo.py override it)
     from omegaconf import OmegaConf
 

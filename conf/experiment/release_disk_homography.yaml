@@ -1,5 +1,5 @@
 # @package _global_
-# Stage 1 of the release recipe of `dynamicglue-disk` (docs/models.md; tools/release/train_release.py
+# Stage 1 of the release recipe of `dynamicglue-disk` (docs/models/dynamicglue-disk.md; tools/release/train_release.py
 # chains both stages): DynamicGlue at its CPU size (128-d, 5 layer pairs) learns matching on
 # DISK keypoints of real photographs under random homographies (SuperGlue / LightGlue-style
 # pre-training). The scikit-image photographs of the train split (12 after the test and val

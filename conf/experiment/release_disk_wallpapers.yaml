@@ -1,5 +1,5 @@
 # @package _global_
-# Stage 1b of the release recipe of `dynamicglue-disk` (docs/models.md; tools/release/train_release.py):
+# Stage 1b of the release recipe of `dynamicglue-disk` (docs/models/dynamicglue-disk.md; tools/release/train_release.py):
 # from stage 1's best weights (init_from), more homography training with 16 more real
 # photographs, from Debian's wallpaper packages (python tools/release/fetch_photos.py, a setup step
 # that apt-get downloads mate-backgrounds and plasma-workspace-wallpapers), added to the train

@@ -48,7 +48,7 @@ from dg_plugin.models.base import Matcher, check_heads, check_pair_inputs, input
 
 EDGE_DIM = 5
 SHIPPED = {"disk": "dynamicglue-disk"}
-"""Shipped weights (``weights=``) -> folder below ``dg_plugin/pretrained/`` (docs/models.md)."""
+"""Shipped weights (``weights=``) -> folder below ``dg_plugin/pretrained/`` (docs/models/dynamicglue-disk.md)."""
 ARCHITECTURE_FIELDS = ("descriptor_dim", "input_dim", "n_layers", "num_heads", "edge_features",
                        "use_time", "pair_norm", "iterative")
 """Constructor arguments fixed by a set of weights (the others are inference settings)."""
@@ -216,7 +216,7 @@ class DynamicGlue(Matcher):
         moving_loss_weight: training only: weight of the non-matchable keypoints labelled as
             moving in the NLL's unmatchable terms (:func:`dg_plugin.losses.nll_loss`).
         weights: ``"disk"`` loads the shipped release weights (``dynamicglue-disk``,
-            docs/models.md) after building; the architecture arguments must be theirs
+            docs/models/dynamicglue-disk.md) after building; the architecture arguments must be theirs
             (``load_matcher("dynamicglue-disk")`` fills them in, :func:`release_preset`).
     """
 

@@ -1,4 +1,4 @@
-"""The release gates of ``dynamicglue-disk`` (docs/models.md) in one table.
+"""The release gates of ``dynamicglue-disk`` (docs/models/dynamicglue-disk.md) in one table.
 
 ::
 

@@ -1,4 +1,4 @@
-"""Train the release model ``dynamicglue-disk`` by its recipe (docs/models.md), resumably.
+"""Train the release model ``dynamicglue-disk`` by its recipe (docs/models/dynamicglue-disk.md), resumably.
 
 ::
 
@@ -39,7 +39,7 @@ STAGES = (("1_homography", "release_disk_homography"), ("1b_wallpapers", "releas
           ("2_street", "release_disk_street"))
 DEFAULT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-disk"
 # The operating point of the shipped weights, chosen on the validation splits only
-# (docs/models.md "Threshold"): the highest threshold of the grid whose street val AUC@20 stays
+# (docs/models/dynamicglue-disk.md "Threshold"): the highest threshold of the grid whose street val AUC@20 stays
 # within 3 points of the authors' LightGlue's there (the AUC gate of the release issue).
 RELEASE_FILTER_THRESHOLD = 0.5
 
