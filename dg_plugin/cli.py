@@ -50,19 +50,19 @@ def _vo(cfg: DictConfig) -> float | None:
     return vo(cfg)["summary"]["ate_4dof_rmse_mean"]
 
 
-def train_main() -> Any:
+def train_main() -> None:
     """``dg-train [overrides]``: fit and test (conf/train.yaml)."""
-    return _hydra_command("train", _train)
+    _hydra_command("train", _train)
 
 
-def eval_main() -> Any:
+def eval_main() -> None:
     """``dg-eval [overrides]``: test a matcher with its weights (conf/eval.yaml)."""
-    return _hydra_command("eval", _evaluate)
+    _hydra_command("eval", _evaluate)
 
 
-def vo_main() -> Any:
+def vo_main() -> None:
     """``dg-vo [overrides]``: stereo visual odometry (conf/vo.yaml, docs/vo.md)."""
-    return _hydra_command("vo", _vo)
+    _hydra_command("vo", _vo)
 
 
 def match_images(path0: str | Path, path1: str | Path, out: str | Path,
@@ -122,8 +122,9 @@ def match_images(path0: str | Path, path1: str | Path, out: str | Path,
             "num_matches": int(len(matches)), "out": str(out)}
 
 
-def match_main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    """``dg-match A B --out pairs.png``: match two images and draw the matches."""
+def match_main(argv: Sequence[str] | None = None) -> int:
+    """``dg-match A B --out pairs.png``: match two images, draw the matches, print a JSON line
+    with the counts; returns the exit status."""
     parser = argparse.ArgumentParser(
         prog="dg-match", description="Match two images and write a side-by-side picture of "
         "the matches (line colour: matching score, red 0 to green 1).")
@@ -143,4 +144,4 @@ def match_main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                           features=args.features, max_keypoints=args.max_keypoints,
                           resize=args.resize or None, device=args.device)
     print(json.dumps(result))
-    return result
+    return 0

@@ -3,6 +3,7 @@ configs of the application folder (a checkout's root here; dg_plugin/_app in a w
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -18,10 +19,12 @@ LEFT, RIGHT = PHOTOS / "motorcycle_left.png", PHOTOS / "motorcycle_right.png"
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_dg_match_writes_both_images_side_by_side_with_the_matches(tmp_path):
+def test_dg_match_writes_both_images_side_by_side_with_the_matches(tmp_path, capsys):
     out = tmp_path / "pics" / "pairs.png"
-    result = cli.match_main([str(LEFT), str(RIGHT), "--out", str(out), "--matcher", "mnn",
+    status = cli.match_main([str(LEFT), str(RIGHT), "--out", str(out), "--matcher", "mnn",
                              "--features", "sift", "--max-keypoints", "300"])
+    assert status == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     picture = cv2.imread(str(out))
     left, right = cv2.imread(str(LEFT)), cv2.imread(str(RIGHT))
     assert picture.shape == (max(left.shape[0], right.shape[0]),
