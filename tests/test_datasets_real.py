@@ -463,7 +463,7 @@ def make_waymo_segment(folder: Path, num_frames: int = 10) -> np.ndarray:
     moving instance, id 7); the vehicle frame is x-forward, the camera 1.5 m up looking ahead."""
     from dg_plugin.depth import save_depth_png
     from dg_plugin.io.poses import write_tum
-    from tools.waymo_convert import DEPTH_SCALE, R_WAYMO_OPENCV
+    from dg_plugin.io.waymo_convert import DEPTH_SCALE, R_WAYMO_OPENCV
 
     T_vehicle_cam = np.eye(4)
     T_vehicle_cam[:3, :3] = R_WAYMO_OPENCV  # the camera looks along the vehicle's x axis
@@ -548,7 +548,7 @@ def test_waymo_malformed_calib_and_instances_name_the_file(tmp_path):
 
 
 def test_waymo_axes_conversion_projects_forward_points_to_the_principal_point():
-    from tools.waymo_convert import project_points, waymo_camera_to_opencv
+    from dg_plugin.io.waymo_convert import project_points, waymo_camera_to_opencv
 
     # A Waymo camera 2 m ahead of the vehicle origin, yawed 90 degrees left (looking along +y).
     T_vehicle_waymo_cam = np.eye(4)
@@ -569,7 +569,7 @@ def test_waymo_axes_conversion_projects_forward_points_to_the_principal_point():
 
 
 def test_waymo_moving_masks_from_boxes_over_the_speed_threshold():
-    from tools.waymo_convert import R_WAYMO_OPENCV, box_corners, box_speed, \
+    from dg_plugin.io.waymo_convert import R_WAYMO_OPENCV, box_corners, box_speed, \
         boxes_to_instance_mask, lidar_depth_image
 
     corners = box_corners([10.0, 0.0, 1.0], 4.0, 2.0, 1.5, np.pi / 2)

@@ -157,7 +157,7 @@ def test_perfect_matches_give_auc_one_and_too_few_matches_count_as_failure():
 # HPatches -------------------------------------------------------------------------------------
 
 def test_hpatches_reader_parses_the_fixture(tmp_path):
-    from tools.make_hpatches_fixture import REFERENCE_SIZE, viewpoint_homographies
+    from tools.fixtures.make_hpatches_fixture import REFERENCE_SIZE, viewpoint_homographies
 
     for k, H in enumerate(viewpoint_homographies(REFERENCE_SIZE), start=2):
         assert np.allclose(read_homography_file(FIXTURE / "v_fixture" / f"H_1_{k}"), H / H[2, 2],

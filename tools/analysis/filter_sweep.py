@@ -111,7 +111,7 @@ def score(cached: Iterable[tuple[dict[str, Any], list[Tensor], list[Tensor], lis
 
 def table(data: str, rows: dict[tuple[float, float], dict[str, float]]) -> str:
     """Markdown, one row per ``(t, m)``, the columns of ``tools/analysis/tune_threshold.py``."""
-    from tools.tune_threshold import COLUMNS, metric_cells
+    from tools.analysis.tune_threshold import COLUMNS, metric_cells
 
     columns = COLUMNS[data]
     lines = [f"| t | m | {' | '.join(name for name, _, _ in columns)} |",
