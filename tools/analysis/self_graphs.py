@@ -77,14 +77,22 @@ def evaluate_split(overrides: Sequence[str]) -> dict[str, float]:
     return aggregate(stats)
 
 
-def quality(candidates: dict[str, tuple[str, ...]], extra: Sequence[str]) -> dict[str, dict]:
+COLUMNS = {"photos@512": ("data=homography",),
+           "photos@2048": ("data=homography", "features.max_keypoints=2048"),
+           "street": ("data=street", *STREET_VALIDATION)}
+
+
+def quality(candidates: dict[str, tuple[str, ...]], extra: Sequence[str],
+            columns: Sequence[str] = tuple(COLUMNS), previous: dict[str, dict] | None = None
+            ) -> dict[str, dict]:
+    """The quality columns of every candidate; ``previous`` rows (an earlier ``quality.json``)
+    keep the columns not measured now."""
     rows: dict[str, dict] = {}
     for name, model in candidates.items():
         base = [*model, *FULL_DEPTH, "features=disk", *extra]
-        row = {}
-        for column, data in (("photos@512", ["data=homography"]),
-                             ("photos@2048", ["data=homography", "features.max_keypoints=2048"]),
-                             ("street", ["data=street", *STREET_VALIDATION])):
+        row = dict((previous or {}).get(name, {}))
+        for column in columns:
+            data = COLUMNS[column]
             metrics = evaluate_split([*base, *data])
             row[column] = {"correct": metrics["num_correct"], "P": metrics["precision"],
                            "auc@20": metrics.get("auc@20")}
@@ -100,11 +108,14 @@ def quality_table(rows: dict[str, dict]) -> str:
     for name, row in rows.items():
         cells = []
         for column in ("photos@512", "photos@2048"):
+            if column not in row:
+                cells.append("-")
+                continue
             correct, precision = row[column]["correct"], row[column]["P"]
             share = (f", {100 * correct / reference[column]['correct']:.0f}%"
-                     if reference and reference[column]["correct"] else "")
-            cells.append(f"{correct:.0f} ({100 * precision:.1f}{share})")
-        cells.append(f"{100 * row['street']['auc@20']:.2f}")
+                     if reference and reference.get(column, {}).get("correct") else "")
+            cells.append(f"{correct:.0f} (P {100 * precision:.1f}{share})")
+        cells.append(f"{100 * row['street']['auc@20']:.2f}" if "street" in row else "-")
         lines.append(f"| {name} | {' | '.join(cells)} |")
     return "\n".join(lines)
 
@@ -177,6 +188,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--timing", action="store_true", help="ms per pair instead of quality")
     parser.add_argument("--sizes", default="512,2048,4096", help="keypoints per image (timing)")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--columns", default=",".join(COLUMNS),
+                        help=f"quality columns to measure (comma-separated of {list(COLUMNS)}); "
+                             f"the others are kept from an earlier quality.json in --out")
     parser.add_argument("--only", action="append", default=[],
                         help="candidate names to run (repeatable; default all)")
     parser.add_argument("--arg", action="append", default=[],
@@ -195,7 +209,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
         text = timing_table(rows, sizes)
         name = "timing"
     else:
-        rows = quality(candidates, args.arg)
+        columns = [c for c in args.columns.split(",") if c]
+        if any(c not in COLUMNS for c in columns):
+            parser.error(f"--columns: {columns} must be among {list(COLUMNS)}")
+        earlier = args.out / "quality.json"
+        previous = json.loads(earlier.read_text()) if earlier.is_file() else None
+        rows = quality(candidates, args.arg, columns, previous)
         text = quality_table(rows)
         name = "quality"
     print(text)
