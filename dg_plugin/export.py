@@ -37,7 +37,8 @@ from dg_plugin.io import write_atomic
 
 
 def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,
-                   onnx: bool = False, revision: str | None = None) -> Path:
+                   onnx: bool = False, revision: str | None = None,
+                   half: bool = False) -> Path:
     """Write ``model.safetensors`` and ``config.json`` (and ONNX files) for a matcher.
 
     Args:
@@ -45,6 +46,9 @@ def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,
         out_dir: the folder to write (created).
         onnx: also export the ONNX graph (see the module docstring); needs ``onnx``.
         revision: the model revision to record (``"v4"``); None records none.
+        half: store floating-point weights as float16 (half the file; they load into the
+            float32 model). For a model larger than the package's size limit
+            (``dynamicglue-lg-disk``); the ``config.json`` records ``"weights_dtype"``.
 
     Returns:
         ``out_dir`` as a Path.
@@ -56,6 +60,9 @@ def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,
     out_dir.mkdir(parents=True, exist_ok=True)
     state_dict = {key: value.detach().cpu().contiguous()
                   for key, value in matcher.matcher.state_dict().items()}
+    if half:
+        state_dict = {key: value.half() if value.is_floating_point() else value
+                      for key, value in state_dict.items()}
     weights = save(state_dict, metadata={"matcher": matcher.name,
                                          "dg_plugin_version": dg_plugin.__version__})
     write_atomic(out_dir / WEIGHTS_FILE, weights)
@@ -70,6 +77,8 @@ def export_matcher(source: str | Path | PairMatcher, out_dir: str | Path,
     }
     if revision is not None:
         config["revision"] = revision
+    if half:
+        config["weights_dtype"] = "float16"
     write_atomic(out_dir / CONFIG_FILE, json.dumps(config, indent=2) + "\n")
     if onnx:
         export_onnx(matcher, out_dir)
@@ -141,9 +150,11 @@ def main(argv: Sequence[str] | None = None) -> Any:
                         help="also write the ONNX graph (DynamicGlue: dynamicglue.onnx)")
     parser.add_argument("--revision", default=None,
                         help="model revision recorded in config.json (e.g. v4)")
+    parser.add_argument("--half", action="store_true",
+                        help="store the weights as float16 (they load into a float32 model)")
     args = parser.parse_args(argv)
     out_dir = export_matcher(args.checkpoint, args.out_dir, onnx=args.onnx,
-                             revision=args.revision)
+                             revision=args.revision, half=args.half)
     print(f"exported {args.checkpoint} to {out_dir}")
     return out_dir
 

@@ -44,7 +44,9 @@ form for. The attention is written with gathers and PyG's grouped softmax
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -60,11 +62,37 @@ from dg_plugin.graph import (cross_topk_edges, descriptor_similarity, mutual_nea
 from dg_plugin.losses import batch_nll_loss, token_confidence_loss
 from dg_plugin.models.base import check_pair_inputs
 from dg_plugin.models.dynamicglue import EDGE_DIM, scale_edge_features
-from dg_plugin.models.lightglue import (CrossBlock, LightGlue, SelfBlock,
-                                        normalize_keypoints_lightglue, rotate)
+from dg_plugin.models.lightglue import (ARCHITECTURE_FIELDS, CrossBlock, LightGlue, SelfBlock,
+                                        normalize_keypoints_lightglue, pretrained_config,
+                                        rotate)
 
 SELF_GRAPHS = ("knn_anchors", "dense")
 ANCHOR_RULES = ("score", "spread")
+SHIPPED = {"dynamicglue-lg-disk": "disk"}
+"""Shipped fine-tuned weights (``weights=``, a folder below ``dg_plugin/pretrained/``) -> the
+authors' weights they started from, whose architecture they keep (docs/models/)."""
+GRAPH_FIELDS = ("self_graph", "k_self", "num_anchors", "anchors", "k_cross", "edge_features",
+                "use_time")
+"""Constructor arguments fixed by a set of fine-tuned weights, beside LightGlue's architecture."""
+
+
+def shipped_folder(weights: str) -> Path:
+    """The folder of the shipped fine-tuned weights ``weights`` (a key of :data:`SHIPPED`)."""
+    if weights not in SHIPPED:
+        raise ValueError(f"weights must be one of {sorted(SHIPPED)}, got {weights!r}")
+    return Path(__file__).resolve().parents[1] / "pretrained" / weights
+
+
+def release_preset(weights: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(fixed, defaults)`` arguments of the zoo preset of shipped weights ``weights``: the
+    architecture and graphs stored in their ``config.json`` (a contradicting argument is an
+    error) and its inference settings (arguments override them)."""
+    config = json.loads((shipped_folder(weights) / "config.json").read_text())
+    conf = dict(config.get("matcher_conf") or {})
+    fixed = {key: conf[key] for key in (*ARCHITECTURE_FIELDS, *GRAPH_FIELDS) if key in conf}
+    defaults = {key: value for key, value in conf.items()
+                if key not in fixed and key != "weights"}
+    return {**fixed, "weights": weights}, defaults
 
 
 # Graphs -------------------------------------------------------------------------------------------
@@ -217,7 +245,9 @@ class DynamicGlueLG(LightGlue):
 
     Args:
         weights: ``"disk"``, ``"aliked"`` or ``"xfeat"``: start from the authors' LightGlue
-            (the default, ``"disk"``); None: random initialisation.
+            (the default, ``"disk"``); a key of :data:`SHIPPED` (``"dynamicglue-lg-disk"``):
+            the shipped fine-tuned weights, checked against the sha256 of their
+            ``config.json``; None: random initialisation.
         self_graph: ``"knn_anchors"`` (default) or ``"dense"``.
         k_self: nearest keypoints each keypoint attends to besides itself (default 20).
         num_anchors: shared anchors per image (default 128; 0: kNN only).
@@ -252,7 +282,13 @@ class DynamicGlueLG(LightGlue):
             raise ValueError(f"k_cross must be >= 1, got {k_cross}")
         if not moving_loss_weight > 0:
             raise ValueError(f"moving_loss_weight must be > 0, got {moving_loss_weight}")
-        super().__init__(weights=weights, **lightglue)
+        shipped = weights if weights in SHIPPED else None
+        if shipped is not None:
+            base = pretrained_config(SHIPPED[shipped])
+            for field in ARCHITECTURE_FIELDS:
+                lightglue.setdefault(field, getattr(base, field))
+        super().__init__(weights=None if shipped else weights, **lightglue)
+        self.weights = weights
         self.self_graph = self_graph
         self.k_self = k_self
         self.num_anchors = num_anchors
@@ -271,12 +307,20 @@ class DynamicGlueLG(LightGlue):
                                              for _ in range(self.n_layers))
             for linear in (*self.edge_logits, *self.edge_values):
                 nn.init.zeros_(linear.weight)
+        if shipped is not None:
+            from dg_plugin.api import check_state_dict
+            from dg_plugin.weights import load_folder_weights
+
+            config, state_dict = load_folder_weights(shipped_folder(shipped))
+            check_state_dict(self, state_dict, shipped, config.get("matcher_conf") or {})
+            self.load_state_dict(state_dict, strict=True)
 
     @staticmethod
     def architecture_conf(conf: dict[str, Any]) -> dict[str, Any]:
         """:meth:`LightGlue.architecture_conf` with ``weights=None``: a model whose weights come
         from a checkpoint is built without reading the authors' file."""
         weights = conf.get("weights", "disk")
+        weights = SHIPPED.get(weights, weights)  # a shipped model keeps its base's architecture
         settings = LightGlue.architecture_conf({**conf, "weights": weights})
         return {**settings, "weights": None}
 

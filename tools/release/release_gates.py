@@ -1,25 +1,32 @@
-"""The release gates of ``dynamicglue-disk`` (docs/models/dynamicglue-disk.md) in one table.
+"""The release gates of the shipped DISK models (docs/models/) in one table.
 
 ::
 
-    python tools/release/release_gates.py                       # run the three comparisons, then tabulate
-    python tools/release/release_gates.py --no-run              # tabulate existing results
+    python tools/release/release_gates.py                              # dynamicglue_disk
+    python tools/release/release_gates.py --candidate dynamicglue_lg_disk \
+        --out logs/release/disk/gates_lg                                # dynamicglue-lg-disk
+    python tools/release/release_gates.py --no-run                     # tabulate existing results
     python tools/release/release_gates.py --candidate dynamicglue_cpu \
-        --candidate-arg ckpts.dynamicglue_cpu=logs/release/disk/1_homography   # another model
+        --candidate-arg ckpts.dynamicglue_cpu=<run>               # a trained checkpoint
 
 Each comparison is one Hydra multirun of MNN, the authors' LightGlue (``lightglue_pretrained``,
-adaptive as shipped) and the candidate, on DISK (512 keypoints per image), in fixed sweep
-folders under ``--out`` (default ``logs/release/disk/gates``):
+adaptive as shipped) and the candidate, on DISK, in fixed sweep folders under ``--out``
+(default ``logs/release/disk/gates``):
 
-- ``street/``: ``eval.py data=street`` (the street test split, 112 pairs);
-- ``homography/``: ``eval.py data=homography`` (60 pairs of 3 photographs never trained on);
-- ``vo/``: ``vo.py data=street`` (the graded VO sequences low / medium / high).
+- ``street/``: ``eval.py data=street`` (the street test split, 112 pairs, 512 keypoints);
+- ``homography_<N>/``: ``eval.py data=homography`` (60 pairs of 3 photographs never trained
+  on) at ``N`` keypoints per image, for each ``N`` of ``--photo-keypoints`` (512, 2048);
+- ``vo/``: ``vo.py data=street`` (the graded VO sequences low / medium / high); ``--skip-vo``
+  leaves the VO gates out of the table (reported as not run).
 
-The gates (fixed by the release issue, never redefined here):
+The gates (never redefined here; the margins are options so that the table of an earlier
+release can be made again: ``--auc-margin 3 --correct-share 0.8 --photo-keypoints 512``):
 
-- street: M_mov and K_mov at most 25% of LightGlue's, AUC@20 within 3 points, P at least its;
-- homography: correct matches (``test/num_correct``, within 3 px of the true homography) at
-  least 80% of LightGlue's, P (the mean over pairs) at least its;
+- street: M_mov and K_mov at most 25% of LightGlue's, AUC@20 at most ``--auc-margin`` (1)
+  point below LightGlue's, P at least its;
+- photographs at every ``N``: correct matches (``test/num_correct``, within 3 px of the true
+  homography) at least ``--correct-share`` (90%) of LightGlue's, P (the mean over pairs) at
+  least its;
 - VO: ATE (4-DoF RMSE) at most LightGlue's on medium and high, below MNN's on all three.
 
 Writes ``gates.md`` and ``gates.json`` into ``--out`` and prints the table.
@@ -45,13 +52,18 @@ def run(command: list[str]) -> None:
     subprocess.run(command, check=True, cwd=ROOT)
 
 
-def run_comparisons(out: Path, candidate: str, extra: Sequence[str]) -> None:
+def run_comparisons(out: Path, candidate: str, extra: Sequence[str],
+                    photo_keypoints: Sequence[int], vo: bool = True) -> None:
     models = f"mnn,{BASELINE},{candidate}"
-    for data in ("street", "homography"):
-        run([sys.executable, "eval.py", "-m", f"model={models}", f"data={data}", "features=disk",
-             f"hydra.sweep.dir={out / data}", *extra])
-    run([sys.executable, "vo.py", "-m", f"model={models}", "data=street", "features=disk",
-         f"hydra.sweep.dir={out / 'vo'}", *extra])
+    run([sys.executable, "eval.py", "-m", f"model={models}", "data=street", "features=disk",
+         f"hydra.sweep.dir={out / 'street'}", *extra])
+    for n in photo_keypoints:
+        run([sys.executable, "eval.py", "-m", f"model={models}", "data=homography",
+             "features=disk", f"features.max_keypoints={n}",
+             f"hydra.sweep.dir={out / f'homography_{n}'}", *extra])
+    if vo:
+        run([sys.executable, "vo.py", "-m", f"model={models}", "data=street", "features=disk",
+             f"hydra.sweep.dir={out / 'vo'}", *extra])
 
 
 def read_comparison(path: Path) -> dict[str, dict[str, float]]:
@@ -82,9 +94,19 @@ def read_vo(folder: Path) -> dict[str, dict[str, float]]:
     return out
 
 
-def gate_rows(street: dict, homography: dict, vo: dict, candidate: str) -> list[dict[str, Any]]:
+def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate: str,
+              auc_margin: float = 1.0, correct_share: float = 0.9) -> list[dict[str, Any]]:
+    """The gate table: one row per gate with both values, the rule and whether it passed.
+
+    Args:
+        street: model -> street test metrics (``M_mov``, ``K_mov``, ``AUC@20``, ``P``, in %).
+        photos: keypoints per image -> model -> homography test metrics (``correct``, ``P``).
+        vo: model -> sequence -> ATE (m), or None (VO not run: no VO rows).
+        candidate: the gated model's name in the tables.
+        auc_margin: the largest AUC@20 shortfall against LightGlue, points.
+        correct_share: the smallest share of LightGlue's correct photograph matches.
+    """
     s_c, s_l = street[candidate], street[BASELINE]
-    h_c, h_l = homography[candidate], homography[BASELINE]
     rows: list[dict[str, Any]] = []
 
     def add(name: str, value: float, reference: float, rule: str, passed: bool) -> None:
@@ -93,16 +115,20 @@ def gate_rows(street: dict, homography: dict, vo: dict, candidate: str) -> list[
 
     for key in ("M_mov", "K_mov"):
         add(f"street {key} (%)", s_c[key], s_l[key], f"<= 25% of LightGlue's "
-            f"({0.25 * s_l[key]:.2f}); {100 * s_c[key] / s_l[key]:.0f}% of it", s_c[key] <= 0.25 * s_l[key])
-    add("street AUC@20", s_c["AUC@20"], s_l["AUC@20"], f">= LightGlue - 3 ({s_l['AUC@20'] - 3:.2f})",
-        s_c["AUC@20"] >= s_l["AUC@20"] - 3.0)
+            f"({0.25 * s_l[key]:.2f}); {100 * s_c[key] / s_l[key]:.0f}% of it",
+            s_c[key] <= 0.25 * s_l[key])
+    add("street AUC@20", s_c["AUC@20"], s_l["AUC@20"],
+        f">= LightGlue - {auc_margin:g} ({s_l['AUC@20'] - auc_margin:.2f})",
+        s_c["AUC@20"] >= s_l["AUC@20"] - auc_margin)
     add("street P (%)", s_c["P"], s_l["P"], ">= LightGlue's", s_c["P"] >= s_l["P"])
-    correct_c, correct_l = h_c["correct"], h_l["correct"]
-    add("homography correct matches", correct_c, correct_l,
-        f">= 80% of LightGlue's ({0.8 * correct_l:.0f}); "
-        f"{100 * correct_c / correct_l:.0f}% of it", correct_c >= 0.8 * correct_l)
-    add("homography P (%)", h_c["P"], h_l["P"], ">= LightGlue's", h_c["P"] >= h_l["P"])
-    for sequence in SEQUENCES:
+    for n, table in sorted(photos.items()):
+        h_c, h_l = table[candidate], table[BASELINE]
+        correct_c, correct_l = h_c["correct"], h_l["correct"]
+        add(f"photos @{n} correct matches", correct_c, correct_l,
+            f">= {100 * correct_share:.0f}% of LightGlue's ({correct_share * correct_l:.0f}); "
+            f"{100 * correct_c / correct_l:.0f}% of it", correct_c >= correct_share * correct_l)
+        add(f"photos @{n} P (%)", h_c["P"], h_l["P"], ">= LightGlue's", h_c["P"] >= h_l["P"])
+    for sequence in SEQUENCES if vo is not None else ():
         ate_c, ate_l, ate_m = vo[candidate][sequence], vo[BASELINE][sequence], vo["mnn"][sequence]
         if sequence != "street_low":
             add(f"VO ATE {sequence} (m)", ate_c, ate_l, "<= LightGlue's", ate_c <= ate_l)
@@ -130,18 +156,35 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--candidate-arg", action="append", default=[],
                         help="extra Hydra override of every run (repeatable)")
     parser.add_argument("--no-run", action="store_true", help="only tabulate existing results")
+    parser.add_argument("--photo-keypoints", default="512,2048",
+                        help="keypoints per image of the photograph gates (comma-separated)")
+    parser.add_argument("--auc-margin", type=float, default=1.0,
+                        help="largest street AUC@20 shortfall against LightGlue, points")
+    parser.add_argument("--correct-share", type=float, default=0.9,
+                        help="smallest share of LightGlue's correct photograph matches")
+    parser.add_argument("--skip-vo", action="store_true",
+                        help="leave the VO comparison out (its gates are reported as not run)")
     args = parser.parse_args(argv)
+    try:
+        photo_keypoints = [int(v) for v in args.photo_keypoints.split(",") if v]
+    except ValueError:
+        parser.error(f"--photo-keypoints: {args.photo_keypoints!r} is not a list of integers")
     out = Path(args.out).resolve()
     if not args.no_run:
-        run_comparisons(out, args.candidate, args.candidate_arg)
+        run_comparisons(out, args.candidate, args.candidate_arg, photo_keypoints,
+                        vo=not args.skip_vo)
     street = read_comparison(out / "street" / "comparison.csv")
-    homography = read_comparison(out / "homography" / "comparison.csv")
-    vo = read_vo(out / "vo")
-    for name, table in (("street", street), ("homography", homography), ("vo", vo)):
+    photos = {n: read_comparison(out / f"homography_{n}" / "comparison.csv")
+              for n in photo_keypoints}
+    vo = None if args.skip_vo else read_vo(out / "vo")
+    tables = {"street": street, **{f"homography_{n}": t for n, t in photos.items()}}
+    if vo is not None:
+        tables["vo"] = vo
+    for name, table in tables.items():
         for model in ("mnn", BASELINE, args.candidate):
             if model not in table:
                 raise ValueError(f"{name}: no result of model={model} below {out / name}")
-    rows = gate_rows(street, homography, vo, args.candidate)
+    rows = gate_rows(street, photos, vo, args.candidate, args.auc_margin, args.correct_share)
     text = markdown(rows, args.candidate)
     out.mkdir(parents=True, exist_ok=True)
     (out / "gates.md").write_text(text)

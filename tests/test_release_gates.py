@@ -1,0 +1,55 @@
+"""tools/release/release_gates.py: the gate rules on hand-made tables, and the comparison files."""
+
+from __future__ import annotations
+
+import pytest
+
+BASE = "lightglue_pretrained"
+
+
+def tables(candidate_auc: float, candidate_correct_2048: float):
+    street = {BASE: {"M_mov": 2.0, "K_mov": 40.0, "AUC@20": 90.0, "P": 95.0},
+              "cand": {"M_mov": 0.4, "K_mov": 10.0, "AUC@20": candidate_auc, "P": 96.0}}
+    photos = {512: {BASE: {"correct": 1000.0, "P": 90.0}, "cand": {"correct": 950.0, "P": 91.0}},
+              2048: {BASE: {"correct": 4000.0, "P": 88.0},
+                     "cand": {"correct": candidate_correct_2048, "P": 89.0}}}
+    vo = {BASE: {"street_low": 0.5, "street_medium": 0.6, "street_high": 0.8},
+          "mnn": {"street_low": 1.0, "street_medium": 1.1, "street_high": 1.2},
+          "cand": {"street_low": 0.4, "street_medium": 0.7, "street_high": 0.7}}
+    return street, photos, vo
+
+
+def test_raised_gates_by_hand(load_tool):
+    gates = load_tool("release_gates")
+    street, photos, vo = tables(candidate_auc=89.2, candidate_correct_2048=3500.0)
+    rows = {row["gate"]: row for row in gates.gate_rows(street, photos, vo, "cand")}
+    assert rows["street M_mov (%)"]["passed"]          # 0.4 <= 0.5
+    assert rows["street K_mov (%)"]["passed"]          # 10 <= 10
+    assert rows["street AUC@20"]["passed"]             # 89.2 >= 89.0
+    assert rows["photos @512 correct matches"]["passed"]        # 950 >= 900
+    assert not rows["photos @2048 correct matches"]["passed"]   # 3500 < 3600
+    assert "88% of it" in rows["photos @2048 correct matches"]["rule"]
+    assert not rows["VO ATE street_medium (m)"]["passed"]       # 0.7 > 0.6
+    assert rows["VO ATE street_high (m)"]["passed"]
+    assert all(rows[f"VO ATE {s} (m) vs MNN"]["passed"] for s in gates.SEQUENCES)
+    # one point of margin: 88.9 fails, the earlier release's 3 points would pass it
+    street, photos, _ = tables(candidate_auc=88.9, candidate_correct_2048=3700.0)
+    raised = {row["gate"]: row["passed"] for row in gates.gate_rows(street, photos, None, "cand")}
+    assert not raised["street AUC@20"] and raised["photos @2048 correct matches"]
+    assert not any(name.startswith("VO") for name in raised)  # VO not run: no VO rows
+    earlier = {row["gate"]: row["passed"]
+               for row in gates.gate_rows(street, photos, None, "cand", auc_margin=3.0)}
+    assert earlier["street AUC@20"]
+
+
+def test_comparison_files_are_read_with_the_total_correct_count(load_tool, tmp_path):
+    gates = load_tool("release_gates")
+    run = tmp_path / "run0"
+    run.mkdir()
+    (run / "metrics.json").write_text('{"test/num_correct": 1234}')
+    (tmp_path / "comparison.csv").write_text(
+        f"model,AUC@20,P,overrides,run_dir\ncand,90.5,97.25,x,{run}\n")
+    rows = gates.read_comparison(tmp_path / "comparison.csv")
+    assert rows == {"cand": {"AUC@20": 90.5, "P": 97.25, "correct": 1234.0}}
+    with pytest.raises(FileNotFoundError, match="without --no-run"):
+        gates.read_comparison(tmp_path / "missing.csv")
