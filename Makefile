@@ -2,7 +2,7 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed
 
-.PHONY: setup train test test-all bench release clean
+.PHONY: setup train test test-all bench release release-lg clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,11 @@ bench: setup
 release: setup
 	$(PY) tools/release/fetch_photos.py --sets wallpapers
 	$(PY) tools/release/train_release.py $(ARGS)
+
+# dynamicglue-lg-disk (docs/models/dynamicglue-lg-disk.md): the authors' LightGlue-DISK fine-tuned
+# on the street scenes and photographs in one resumable stage, exported as float16.
+release-lg: setup
+	$(PY) tools/release/train_release.py --recipe lg $(ARGS)
 
 clean:
 	rm -rf .venv logs .pytest_cache

@@ -1,9 +1,16 @@
-"""Train the release model ``dynamicglue-disk`` by its recipe (docs/models/dynamicglue-disk.md), resumably.
+"""Train a shipped DISK model by its recipe (docs/models/), resumably, then export it.
 
 ::
 
-    python tools/release/train_release.py                 # all stages, then export
+    python tools/release/train_release.py                 # dynamicglue-disk: all stages, export
     python tools/release/train_release.py trainer=gpu     # extra Hydra overrides go to every stage
+    python tools/release/train_release.py --recipe lg     # dynamicglue-lg-disk (make release-lg)
+
+``--recipe lg`` (docs/models/dynamicglue-lg-disk.md) is one stage,
+``release_lg_street_mixed``: from the authors' LightGlue-DISK weights, the street scenes with
+every truly moving keypoint non-matchable and one batch of homography photographs after every
+four street batches; it is exported as float16 to ``dg_plugin/pretrained/dynamicglue-lg-disk``.
+The rest of this docstring is the ``disk`` recipe.
 
 Stages (``conf/experiment/release_disk_*.yaml``), each in a fixed run folder under
 ``logs/release/disk/``:
@@ -38,6 +45,12 @@ sys.path.insert(0, str(ROOT))  # dg_plugin from a checkout
 STAGES = (("1_homography", "release_disk_homography"), ("1b_wallpapers", "release_disk_wallpapers"),
           ("2_street", "release_disk_street"))
 DEFAULT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-disk"
+# dynamicglue-lg-disk (docs/models/dynamicglue-lg-disk.md): one stage from the authors'
+# LightGlue-DISK weights, exported as float16 (the package's size limit).
+LG_STAGES = (("lg_street_mixed", "release_lg_street_mixed"),)
+LG_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-lg-disk"
+LG_FILTER_THRESHOLD = 0.1
+RECIPES = {"disk": (STAGES, DEFAULT_OUT), "lg": (LG_STAGES, LG_OUT)}
 # The operating point of the shipped weights, chosen on the validation splits only
 # (docs/models/dynamicglue-disk.md "Threshold"): the highest threshold of the grid whose street val AUC@20 stays
 # within 3 points of the authors' LightGlue's there (the AUC gate of the release issue).
@@ -93,23 +106,39 @@ def main(argv: Sequence[str] | None = None) -> Path:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("overrides", nargs="*", help="Hydra overrides for every stage")
     parser.add_argument("--log-dir", default=str(ROOT / "logs"), help="paths.log_dir")
-    parser.add_argument("--stages", nargs="*", default=[name for name, _ in STAGES],
-                        choices=[name for name, _ in STAGES])
-    parser.add_argument("--out", default=str(DEFAULT_OUT),
-                        help="exported folder of the final weights ('' = no export)")
-    parser.add_argument("--filter-threshold", type=float, default=RELEASE_FILTER_THRESHOLD,
-                        help="filter_threshold stored with the exported weights")
+    parser.add_argument("--recipe", default="disk", choices=sorted(RECIPES),
+                        help="disk: dynamicglue-disk's three stages; lg: dynamicglue-lg-disk")
+    parser.add_argument("--stages", nargs="*", default=None,
+                        choices=[name for stages, _ in RECIPES.values() for name, _ in stages],
+                        help="stages to run (default: all of the recipe)")
+    parser.add_argument("--out", default=None,
+                        help="exported folder of the final weights (default: the recipe's "
+                             "shipped folder; '' = no export)")
+    parser.add_argument("--filter-threshold", type=float, default=None,
+                        help="filter_threshold stored with the exported weights (default: "
+                             f"{RELEASE_FILTER_THRESHOLD} for disk, {LG_FILTER_THRESHOLD} for lg)")
+    parser.add_argument("--revision", default=None, help="model revision recorded on export")
     args = parser.parse_args(argv)
+    stages, default_out = RECIPES[args.recipe]
+    stages_run = stages
+    if args.stages is None:
+        args.stages = [name for name, _ in stages]
+    if args.out is None:
+        args.out = str(default_out)
+    if args.filter_threshold is None:
+        args.filter_threshold = (LG_FILTER_THRESHOLD if args.recipe == "lg"
+                                 else RELEASE_FILTER_THRESHOLD)
     if not 0.0 <= args.filter_threshold <= 1.0:
         parser.error(f"--filter-threshold: {args.filter_threshold} is not a probability in [0, 1]")
     log_dir = Path(args.log_dir).resolve()
     best = None
-    for name, experiment in STAGES:
+    for name, experiment in stages_run:
         if name not in args.stages:
             continue
         init_from = best
-        if init_from is None and name != STAGES[0][0]:
-            previous = stage_dir(log_dir, STAGES[[n for n, _ in STAGES].index(name) - 1][0])
+        if init_from is None and name != stages_run[0][0]:
+            previous = stage_dir(log_dir,
+                                 stages_run[[n for n, _ in stages_run].index(name) - 1][0])
             init_from = best_checkpoint(previous)
         best = run_stage(name, experiment, log_dir, args.overrides, init_from)
     if best is not None and args.out:
@@ -117,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         from dg_plugin.export import export_matcher
 
         out = export_matcher(load_matcher(str(best), filter_threshold=args.filter_threshold),
-                             args.out)
+                             args.out, revision=args.revision, half=args.recipe == "lg")
         print(f"[release] exported {best} -> {out}", flush=True)
     return best
 
