@@ -52,9 +52,9 @@ def run(command: list[str]) -> None:
     subprocess.run(command, check=True, cwd=ROOT)
 
 
-def run_comparisons(out: Path, candidate: str, extra: Sequence[str],
+def run_comparisons(out: Path, models: str, extra: Sequence[str],
                     photo_keypoints: Sequence[int], vo: bool = True) -> None:
-    models = f"mnn,{BASELINE},{candidate}"
+    """The multiruns of ``models`` (comma-separated ``model=`` choices) into ``out``."""
     run([sys.executable, "eval.py", "-m", f"model={models}", "data=street", "features=disk",
          f"hydra.sweep.dir={out / 'street'}", *extra])
     for n in photo_keypoints:
@@ -152,7 +152,14 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default=str(ROOT / "logs" / "release" / "disk" / "gates"))
-    parser.add_argument("--candidate", default="dynamicglue_disk", help="model= choice gated")
+    parser.add_argument("--candidate", default="dynamicglue_disk",
+                        help="model= choice(s) gated, comma-separated")
+    parser.add_argument("--runs", default=None,
+                        help="model= choices to run (default: mnn, LightGlue and the "
+                             "candidates); e.g. only a new candidate, with --extra-out naming "
+                             "an earlier --out that holds the others")
+    parser.add_argument("--extra-out", action="append", default=[], type=Path,
+                        help="an earlier --out whose results are read too (repeatable)")
     parser.add_argument("--candidate-arg", action="append", default=[],
                         help="extra Hydra override of every run (repeatable)")
     parser.add_argument("--no-run", action="store_true", help="only tabulate existing results")
@@ -170,22 +177,40 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     except ValueError:
         parser.error(f"--photo-keypoints: {args.photo_keypoints!r} is not a list of integers")
     out = Path(args.out).resolve()
+    candidates = [c for c in args.candidate.split(",") if c]
     if not args.no_run:
-        run_comparisons(out, args.candidate, args.candidate_arg, photo_keypoints,
-                        vo=not args.skip_vo)
-    street = read_comparison(out / "street" / "comparison.csv")
-    photos = {n: read_comparison(out / f"homography_{n}" / "comparison.csv")
+        run_comparisons(out, args.runs or ",".join(["mnn", BASELINE, *candidates]),
+                        args.candidate_arg, photo_keypoints, vo=not args.skip_vo)
+    folders = [out, *(path.resolve() for path in args.extra_out)]
+
+    def merged(read, relative: str) -> dict:
+        table: dict = {}
+        for folder in folders:
+            if (folder / relative).exists():
+                table.update(read(folder / relative))
+        if not table:
+            read(out / relative)  # raises, naming the missing file
+        return table
+
+    street = merged(read_comparison, "street/comparison.csv")
+    photos = {n: merged(read_comparison, f"homography_{n}/comparison.csv")
               for n in photo_keypoints}
-    vo = None if args.skip_vo else read_vo(out / "vo")
+    vo = None if args.skip_vo else merged(read_vo, "vo")
     tables = {"street": street, **{f"homography_{n}": t for n, t in photos.items()}}
     if vo is not None:
         tables["vo"] = vo
     for name, table in tables.items():
-        for model in ("mnn", BASELINE, args.candidate):
+        for model in ("mnn", BASELINE, *candidates):
             if model not in table:
-                raise ValueError(f"{name}: no result of model={model} below {out / name}")
-    rows = gate_rows(street, photos, vo, args.candidate, args.auc_margin, args.correct_share)
-    text = markdown(rows, args.candidate)
+                raise ValueError(f"{name}: no result of model={model} below "
+                                 f"{', '.join(str(f / name) for f in folders)}")
+    rows, texts = [], []
+    for candidate in candidates:
+        candidate_rows = gate_rows(street, photos, vo, candidate, args.auc_margin,
+                                   args.correct_share)
+        rows += [{**row, "model": candidate} for row in candidate_rows]
+        texts.append(markdown(candidate_rows, candidate))
+    text = "\n".join(texts)
     out.mkdir(parents=True, exist_ok=True)
     (out / "gates.md").write_text(text)
     (out / "gates.json").write_text(json.dumps(rows, indent=1))
