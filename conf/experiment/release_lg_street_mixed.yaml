@@ -2,8 +2,9 @@
 # Fine-tuning recipe of `dynamicglue-lg-disk` (docs/models/dynamicglue-lg-disk.md): from the
 # authors' LightGlue-DISK weights (model=dynamicglue_lg), the rendered street scenes with every
 # truly moving keypoint labelled non-matchable (train_moving=gt), and after every 4 street
-# batches one batch of real photographs under random homographies (two new images per pair, the
-# overlap of the validation and test pairs), so that the sparse graph keeps the static matches.
+# batches one batch of real photographs under random homographies (all pairs of 10 views of a
+# crop of one of scikit-image's training photographs), so that the sparse graph keeps the
+# static matches.
 #   python train.py experiment=release_lg_street_mixed      (resume: ckpt_path=last)
 defaults:
   - override /data: mixed
@@ -24,7 +25,8 @@ data:
     train_moving: gt
     batch_size: 4
   secondary:
-    num_train_pairs: 1200          # two new crops of one of the 8 training photographs per pair
+    num_train_pairs: 270           # 6 view groups x 45 pairs: 60 DISK extractions (two new images
+    train_views: 10                # per pair would cost 2 per pair); each pair is seen about twice
     num_val_pairs: 20
     batch_size: 4
 
@@ -36,8 +38,9 @@ model:
 
 trainer:
   max_epochs: -1
-  max_steps: 1400                  # 4 epochs of 280 street + 70 photograph batches
-  max_time: "00:01:45:00"          # the CPU budget; checkpoints every validation, resumable
+  max_steps: 525                   # 1.5 epochs of 280 street + 70 photograph batches (about an hour
+                                   # on 2 CPU cores); validation and a checkpoint every 175 steps
+  max_time: "00:02:30:00"          # the recipe's CPU budget; resumable (ckpt_path=last)
   val_check_interval: 175
   check_val_every_n_epoch: null
 
