@@ -38,8 +38,8 @@ model:
 
 trainer:
   max_epochs: -1
-  max_steps: 525                   # 1.5 epochs of 280 street + 70 photograph batches (about an hour
-                                   # on 2 CPU cores); validation and a checkpoint every 175 steps
+  max_steps: 350                   # one epoch of 280 street + 70 photograph batches (32 min on 2 CPU
+                                   # cores); validation and a checkpoint every 175 steps
   max_time: "00:02:30:00"          # the recipe's CPU budget; resumable (ckpt_path=last)
   val_check_interval: 175
   check_val_every_n_epoch: null

@@ -90,9 +90,14 @@ def forward_split(overrides: Sequence[str]) -> list[tuple[dict[str, Any], list[T
         with torch.no_grad():
             pred = module(batch)
         slices0, slices1 = pair_slices(batch["ptr0"]), pair_slices(batch["ptr1"])
-        out.append((batch, list(pred["log_assignment"]),
-                    [pred["matchability0"][s] for s in slices0],
-                    [pred["matchability1"][s] for s in slices1]))
+        assignments = list(pred["log_assignment"])
+        if "matchability0" in pred:
+            matchability0 = [pred["matchability0"][s] for s in slices0]
+            matchability1 = [pred["matchability1"][s] for s in slices1]
+        else:  # LightGlue's layout: the dustbins hold log(1 - sigma) (0 for a pruned point)
+            matchability0 = [-torch.expm1(a[:-1, -1]) for a in assignments]
+            matchability1 = [-torch.expm1(a[-1, :-1]) for a in assignments]
+        out.append((batch, assignments, matchability0, matchability1))
     return out
 
 
