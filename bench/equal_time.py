@@ -7,8 +7,9 @@
     python bench/equal_time.py --street logs/equal_time/street.json   # add street AUC@20 cells
 
 A user with a time budget picks the keypoint count too, so every matcher is measured at every
-count: the adaptive LightGlue with the authors' DISK weights (as shipped: early exit and
-pruning), the shipped DynamicGlue models and MNN. Inputs are the real viewpoint pair of
+count: kornia's LightGlue with the authors' DISK weights (adaptive as shipped: early exit and
+pruning; the reference of ``make bench``), the shipped DynamicGlue models and MNN; any zoo
+name can be added (``--matchers``). Inputs are the real viewpoint pair of
 ``make bench`` (OpenCV's graf1 -> graf3 at 1280 px, DISK strongest-first, :mod:`bench_inputs`),
 whose true homography ``H1to3p.xml`` gives the correct matches (within 3 px); ms per pair is
 the matcher's forward, 2 torch threads, median of ``--repeats`` after a warm-up, matchers
@@ -36,7 +37,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 ROOT = Path(__file__).resolve().parents[1]
-MATCHERS = ("mnn", "lightglue-disk", "dynamicglue-disk", "dynamicglue-lg-disk")
+KORNIA_LIGHTGLUE = "kornia-lightglue-disk"
+MATCHERS = ("mnn", KORNIA_LIGHTGLUE, "dynamicglue-disk", "dynamicglue-lg-disk")
 CORRECT_PX = 3.0
 
 
@@ -75,9 +77,23 @@ def count_correct(matches0: torch.Tensor, keypoints0: torch.Tensor, keypoints1: 
 
 
 def build(name: str) -> Any:
-    from dg_plugin import load_matcher
+    """``inputs -> outputs`` of zoo name ``name``, or of :data:`KORNIA_LIGHTGLUE`: kornia's
+    LightGlue with the authors' DISK weights, adaptive as shipped (the reference implementation
+    of ``make bench``)."""
+    if name != KORNIA_LIGHTGLUE:
+        from dg_plugin import load_matcher
 
-    return load_matcher(name)
+        return load_matcher(name)
+    from bench_matchers import pretrained_kornia_lightglue
+
+    matcher = pretrained_kornia_lightglue("adaptive")
+
+    def run(inputs: dict[str, Any]) -> dict[str, Any]:
+        return matcher({key: {"keypoints": image["keypoints"][None],
+                              "descriptors": image["descriptors"][None],
+                              "image_size": image["image_size"][None]}
+                        for key, image in inputs.items()})
+    return run
 
 
 def measure(names: Sequence[str], sizes: Sequence[int], repeats: int) -> list[dict[str, Any]]:
