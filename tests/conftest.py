@@ -62,7 +62,7 @@ def pretrained_descriptor_overrides(name: str) -> list[str] | None:
     weights = OmegaConf.select(model, "matcher_conf.weights") or preset.get("weights")
     if weights is None:
         return None
-    if matcher == "dynamicglue":
+    if matcher == "dynamicglue" or weights not in PRETRAINED:  # shipped weights of ours
         return [f"data.descriptor_dim={preset['input_dim']}"]
     return [f"data.descriptor_dim={PRETRAINED[weights].input_dim}"]
 

@@ -49,7 +49,7 @@ DEFAULT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-disk"
 # LightGlue-DISK weights, exported as float16 (the package's size limit).
 LG_STAGES = (("lg_street_mixed", "release_lg_street_mixed"),)
 LG_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-lg-disk"
-LG_FILTER_THRESHOLD = 0.1
+LG_FILTER_THRESHOLD = 0.2  # chosen on validation (docs/models/dynamicglue-lg-disk.md)
 RECIPES = {"disk": (STAGES, DEFAULT_OUT), "lg": (LG_STAGES, LG_OUT)}
 # The operating point of the shipped weights, chosen on the validation splits only
 # (docs/models/dynamicglue-disk.md "Threshold"): the highest threshold of the grid whose street val AUC@20 stays

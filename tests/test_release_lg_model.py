@@ -1,0 +1,100 @@
+"""The shipped ``dynamicglue-lg-disk`` (docs/models/dynamicglue-lg-disk.md): offline loading of
+the float16 file, stored matches on a fixed real input, their geometry, the preset's rules."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dg_plugin import load_matcher, registry
+from dg_plugin.models import dynamicglue_lg as lg_module
+
+FIXTURE = Path(__file__).parent / "fixtures" / "release" / "motorcycle_disk_lg.npz"
+MAX_SIZE_BYTES = 25 * 2**20
+
+
+@pytest.fixture(scope="module")
+def fixed_pair():
+    data = dict(np.load(FIXTURE))
+    inputs = {f"image{s}": {
+        "keypoints": torch.from_numpy(data[f"keypoints{s}"]),
+        "descriptors": torch.from_numpy(data[f"descriptors{s}"].astype(np.float32)),
+        "image_size": torch.from_numpy(data[f"image_size{s}"]), "timestamp": 0.0}
+        for s in "01"}
+    return data, inputs
+
+
+@pytest.fixture(scope="module")
+def release():
+    return load_matcher("dynamicglue-lg-disk")
+
+
+def test_shipped_files_are_in_the_package_small_and_recorded():
+    folder = lg_module.shipped_folder("dynamicglue-lg-disk")
+    weights = folder / "model.safetensors"
+    assert folder.parent.name == "pretrained" and folder.parent.parent.name == "dg_plugin"
+    assert 0 < weights.stat().st_size <= MAX_SIZE_BYTES
+    config = json.loads((folder / "config.json").read_text())
+    assert config["matcher"] == "dynamicglue_lg" and config["weights_dtype"] == "float16"
+    assert config["revision"] and len(config["sha256"]) == 64
+
+
+def test_architecture_and_graphs_come_from_the_weights(release):
+    model = release.matcher
+    assert isinstance(model, lg_module.DynamicGlueLG)
+    assert (model.descriptor_dim, model.n_layers, model.input_dim) == (256, 9, 128)
+    assert model.weights == "dynamicglue-lg-disk"
+    assert next(model.parameters()).dtype == torch.float32  # float16 file, float32 model
+    assert "dynamicglue-lg-disk" in registry.list_matchers()
+
+
+def test_reproduces_the_stored_matches(release, fixed_pair):
+    data, inputs = fixed_pair
+    with torch.inference_mode():
+        out = release(inputs)
+    matches0 = out["matches0"].numpy()
+    assert (matches0 >= 0).sum() > 50
+    np.testing.assert_array_equal(matches0, data["matches0"])
+    np.testing.assert_allclose(out["matching_scores0"].numpy(), data["matching_scores0"],
+                               atol=1e-4)
+
+
+def test_matches_follow_the_rectified_stereo_geometry(fixed_pair):
+    data, _ = fixed_pair
+    valid = data["matches0"] >= 0
+    kp0 = data["keypoints0"][valid]
+    kp1 = data["keypoints1"][data["matches0"][valid]]
+    dy = np.abs(kp0[:, 1] - kp1[:, 1])
+    disparity = kp0[:, 0] - kp1[:, 0]
+    good = (dy < 2.0) & (disparity > -2.0) & (disparity < 120.0)
+    assert good.mean() > 0.9, good.mean()
+
+
+def test_preset_arguments(fixed_pair):
+    data, inputs = fixed_pair
+    strict = load_matcher("dynamicglue-lg-disk", filter_threshold=0.9)
+    with torch.inference_mode():
+        kept = strict(inputs)["matches0"].numpy()
+    assert 0 < (kept >= 0).sum() < (data["matches0"] >= 0).sum()
+    assert np.all(kept[kept >= 0] == data["matches0"][kept >= 0])
+    with pytest.raises(ValueError, match="k_self"):
+        registry.get_matcher("dynamicglue-lg-disk", k_self=5)
+
+
+def test_a_flipped_byte_is_refused(tmp_path):
+    import shutil
+
+    from dg_plugin.weights import WeightsIntegrityError
+
+    folder = tmp_path / "copy"
+    shutil.copytree(lg_module.shipped_folder("dynamicglue-lg-disk"), folder)
+    weights = folder / "model.safetensors"
+    content = bytearray(weights.read_bytes())
+    content[len(content) // 2] ^= 0x01
+    weights.write_bytes(bytes(content))
+    with pytest.raises(WeightsIntegrityError, match="model.safetensors.*sha256"):
+        load_matcher(folder)
