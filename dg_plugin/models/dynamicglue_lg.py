@@ -399,12 +399,7 @@ class DynamicGlueLG(LightGlue):
         layers0 = torch.full((n,), self.n_layers, dtype=torch.long, device=x0.device)
         layers1 = torch.full((m,), self.n_layers, dtype=torch.long, device=x0.device)
         if n == 0 or m == 0:  # nothing to attend to: no layer runs
-            assignment = self.heads[-1](x0, x1)[0]
-            return {"log_assignment": assignment, "layers": [assignment] * self.n_layers,
-                    "stop": self.n_layers, "layers0": layers0, "layers1": layers1,
-                    "tokens": [(self._token_confidence(layer, x0),
-                                self._token_confidence(layer, x1))
-                               for layer in range(self.n_layers - 1)]}
+            return self._without_layers(x0, x1, layers0, layers1)
         scores0 = data["scores0"][pair0] if data.get("scores0") is not None else None
         scores1 = data["scores1"][pair1] if data.get("scores1") is not None else None
         geometry = self._pair_geometry(data, b, pair0, pair1)
@@ -428,23 +423,11 @@ class DynamicGlueLG(LightGlue):
             edge0, edge1 = union_cross_edges(x0.detach(), x1.detach(), self.k_cross)
             terms = self._edge_terms(layer, geometry, index0, index1, edge0, edge1)
             x0, x1 = sparse_cross_block(block.cross_block, x0, x1, edge0, edge1, *terms)
-            if not adaptive:
-                per_layer.append(self.heads[layer](x0, x1)[0])
-                if layer < self.n_layers - 1:
-                    tokens.append((self._token_confidence(layer, x0),
-                                   self._token_confidence(layer, x1)))
-                continue
-            if layer == self.n_layers - 1:
+            stop_here, keep0, keep1 = self._after_layer(layer, x0, x1, n + m, adaptive,
+                                                        early_stop, prune, per_layer, tokens)
+            if stop_here:
                 break
-            confidence0 = confidence1 = None
-            if early_stop:
-                confidence0 = self._token_confidence(layer, x0)
-                confidence1 = self._token_confidence(layer, x1)
-                if self._should_stop(confidence0, confidence1, layer, n + m):
-                    break
-            if prune:
-                keep0 = self._keep(layer, x0, confidence0)
-                keep1 = self._keep(layer, x1, confidence1)
+            if keep0 is not None:
                 if not bool(keep0.all()) or not bool(keep1.all()):
                     if not bool(keep0.any()) or not bool(keep1.any()):
                         # an image without points: nothing left to match, stop here
@@ -465,24 +448,8 @@ class DynamicGlueLG(LightGlue):
         if not adaptive:
             return {"log_assignment": per_layer[-1], "layers": per_layer, "stop": stop,
                     "layers0": layers0, "layers1": layers1, "tokens": tokens}
-        return {"log_assignment": self._scatter_assignment(layer, x0, x1, index0, index1, n, m),
+        return {"log_assignment": self._pruned_assignment(layer, x0, x1, index0, index1, n, m),
                 "layers": None, "stop": stop, "layers0": layers0, "layers1": layers1}
-
-    def _scatter_assignment(self, layer: int, x0: Tensor, x1: Tensor, index0: Tensor,
-                            index1: Tensor, n: int, m: int) -> Tensor:
-        """Head ``layer`` on the kept points, in the ``(n + 1, m + 1)`` layout (pruned points
-        certainly unmatched)."""
-        kept = self.heads[layer](x0, x1)[0]
-        if index0.numel() == n and index1.numel() == m:
-            return kept
-        assignment = kept.new_full((n + 1, m + 1), -math.inf)
-        assignment[n, m] = 0.0
-        assignment[:n, m] = 0.0
-        assignment[n, :m] = 0.0
-        assignment[index0[:, None], index1[None, :]] = kept[:-1, :-1]
-        assignment[index0, m] = kept[:-1, -1]
-        assignment[n, index1] = kept[-1, :-1]
-        return assignment
 
     def match(self, data: dict[str, Any]) -> dict[str, Any]:
         """Match a batch (see :mod:`dg_plugin.batching`); the outputs of :class:`LightGlue`."""

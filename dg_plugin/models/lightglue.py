@@ -370,12 +370,7 @@ class LightGlue(Matcher):
         layers0 = torch.full((n,), self.n_layers, dtype=torch.long, device=x0.device)
         layers1 = torch.full((m,), self.n_layers, dtype=torch.long, device=x0.device)
         if n == 0 or m == 0:  # nothing to attend to: no layer runs
-            assignment = self.heads[-1](x0, x1)[0]
-            return {"log_assignment": assignment, "layers": [assignment] * self.n_layers,
-                    "stop": self.n_layers, "layers0": layers0, "layers1": layers1,
-                    "tokens": [(self._token_confidence(layer, x0),
-                                self._token_confidence(layer, x1))
-                               for layer in range(self.n_layers - 1)]}
+            return self._without_layers(x0, x1, layers0, layers1)
         rotation0 = self.positional_encoding(normalize_keypoints_lightglue(keypoints0, size0))
         rotation1 = self.positional_encoding(normalize_keypoints_lightglue(keypoints1, size1))
         adaptive = self._adaptive()
@@ -387,23 +382,11 @@ class LightGlue(Matcher):
         tokens: list[tuple[Tensor, Tensor]] = []
         for layer in range(self.n_layers):
             x0, x1 = self.layers[layer](x0, x1, rotation0, rotation1)
-            if not adaptive:
-                per_layer.append(self.heads[layer](x0, x1)[0])
-                if layer < self.n_layers - 1:  # the tokens the confidence loss trains
-                    tokens.append((self._token_confidence(layer, x0),
-                                   self._token_confidence(layer, x1)))
-                continue
-            if layer == self.n_layers - 1:
+            stop_here, keep0, keep1 = self._after_layer(layer, x0, x1, n + m, adaptive,
+                                                        early_stop, prune, per_layer, tokens)
+            if stop_here:
                 break
-            confidence0 = confidence1 = None
-            if early_stop:
-                confidence0 = self._token_confidence(layer, x0)
-                confidence1 = self._token_confidence(layer, x1)
-                if self._should_stop(confidence0, confidence1, layer, n + m):
-                    break
-            if prune:
-                keep0 = self._keep(layer, x0, confidence0)
-                keep1 = self._keep(layer, x1, confidence1)
+            if keep0 is not None:
                 layers0[index0[~keep0]] = layer + 1
                 layers1[index1[~keep1]] = layer + 1
                 index0, x0 = index0[keep0], x0[keep0]
@@ -416,19 +399,61 @@ class LightGlue(Matcher):
         if not adaptive:
             return {"log_assignment": per_layer[-1], "layers": per_layer, "stop": stop,
                     "layers0": layers0, "layers1": layers1, "tokens": tokens}
+        return {"log_assignment": self._pruned_assignment(layer, x0, x1, index0, index1, n, m),
+                "layers": None, "stop": stop, "layers0": layers0, "layers1": layers1}
+
+    def _after_layer(self, layer: int, x0: Tensor, x1: Tensor, num_points: int, adaptive: bool,
+                     early_stop: bool, prune: bool, per_layer: list[Tensor],
+                     tokens: list[tuple[Tensor, Tensor]]
+                     ) -> tuple[bool, Tensor | None, Tensor | None]:
+        """What follows layer ``layer``: ``(stop, keep0, keep1)``. Without adaptivity the layer's
+        head and tokens are appended to ``per_layer`` / ``tokens`` (for the loss) and nothing
+        stops; with it, the early-exit rule may stop the pair (always after the last layer) and
+        the pruning rule gives the points to keep (None: no pruning)."""
+        if not adaptive:
+            per_layer.append(self.heads[layer](x0, x1)[0])
+            if layer < self.n_layers - 1:  # the tokens the confidence loss trains
+                tokens.append((self._token_confidence(layer, x0),
+                               self._token_confidence(layer, x1)))
+            return False, None, None
+        if layer == self.n_layers - 1:
+            return True, None, None
+        confidence0 = confidence1 = None
+        if early_stop:
+            confidence0 = self._token_confidence(layer, x0)
+            confidence1 = self._token_confidence(layer, x1)
+            if self._should_stop(confidence0, confidence1, layer, num_points):
+                return True, None, None
+        if not prune:
+            return False, None, None
+        return False, self._keep(layer, x0, confidence0), self._keep(layer, x1, confidence1)
+
+    def _without_layers(self, x0: Tensor, x1: Tensor, layers0: Tensor, layers1: Tensor
+                        ) -> dict[str, Any]:
+        """The result of a pair with an image without keypoints: the last head on the input
+        features, every layer "run" (nothing to attend to), for the loss and the outputs."""
+        assignment = self.heads[-1](x0, x1)[0]
+        return {"log_assignment": assignment, "layers": [assignment] * self.n_layers,
+                "stop": self.n_layers, "layers0": layers0, "layers1": layers1,
+                "tokens": [(self._token_confidence(layer, x0), self._token_confidence(layer, x1))
+                           for layer in range(self.n_layers - 1)]}
+
+    def _pruned_assignment(self, layer: int, x0: Tensor, x1: Tensor, index0: Tensor,
+                           index1: Tensor, n: int, m: int) -> Tensor:
+        """Head ``layer`` on the kept points ``index0`` / ``index1`` (features ``x0``, ``x1``)
+        in the ``(n + 1, m + 1)`` layout of all points: pruned points are certainly unmatched
+        (``-inf`` rows and columns, dustbin 0)."""
         kept = self.heads[layer](x0, x1)[0]
         if index0.numel() == n and index1.numel() == m:
-            assignment = kept
-        else:  # pruned points are certainly unmatched
-            assignment = kept.new_full((n + 1, m + 1), -math.inf)
-            assignment[n, m] = 0.0
-            assignment[:n, m] = 0.0
-            assignment[n, :m] = 0.0
-            assignment[index0[:, None], index1[None, :]] = kept[:-1, :-1]
-            assignment[index0, m] = kept[:-1, -1]
-            assignment[n, index1] = kept[-1, :-1]
-        return {"log_assignment": assignment, "layers": None, "stop": stop,
-                "layers0": layers0, "layers1": layers1}
+            return kept
+        assignment = kept.new_full((n + 1, m + 1), -math.inf)
+        assignment[n, m] = 0.0
+        assignment[:n, m] = 0.0
+        assignment[n, :m] = 0.0
+        assignment[index0[:, None], index1[None, :]] = kept[:-1, :-1]
+        assignment[index0, m] = kept[:-1, -1]
+        assignment[n, index1] = kept[-1, :-1]
+        return assignment
 
     def _match_batch_pair(self, data: dict[str, Any], b: int, pair0: slice, pair1: slice
                           ) -> dict[str, Any]:
