@@ -134,3 +134,16 @@ def load_tool():
         return module
 
     return load
+
+
+def rectified_stereo_share(data) -> float:
+    """Share of the stored ``matches0`` of a rectified stereo fixture (motorcycle) that keep
+    their row (|dy| < 2 px) and have a disparity in (-2, 120) px."""
+    import numpy as np
+
+    valid = data["matches0"] >= 0
+    kp0 = data["keypoints0"][valid]
+    kp1 = data["keypoints1"][data["matches0"][valid]]
+    dy = np.abs(kp0[:, 1] - kp1[:, 1])
+    disparity = kp0[:, 0] - kp1[:, 0]
+    return float(((dy < 2.0) & (disparity > -2.0) & (disparity < 120.0)).mean())

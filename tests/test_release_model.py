@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import rectified_stereo_share
 from dg_plugin import load_matcher, registry
 from dg_plugin.models import dynamicglue as dg_module
 
@@ -62,13 +63,8 @@ def test_release_matches_follow_the_rectified_stereo_geometry(fixed_pair):
     # motorcycle_left / right are rectified: a correct match keeps its row and has a disparity
     # of 0-~90 px at this size (the stored matches are checked against the model above).
     data, _ = fixed_pair
-    valid = data["matches0"] >= 0
-    kp0 = data["keypoints0"][valid]
-    kp1 = data["keypoints1"][data["matches0"][valid]]
-    dy = np.abs(kp0[:, 1] - kp1[:, 1])
-    disparity = kp0[:, 0] - kp1[:, 0]
-    good = (dy < 2.0) & (disparity > -2.0) & (disparity < 120.0)
-    assert good.mean() > 0.9, good.mean()
+    share = rectified_stereo_share(data)
+    assert share > 0.9, share
 
 
 def test_preset_arguments(fixed_pair):

@@ -167,10 +167,20 @@ def _rows(linear: nn.Linear, x: Tensor, heads: int) -> Tensor:
     return linear(x).unflatten(-1, (heads, -1))
 
 
+def anchor_neighbours(neighbours: Tensor, anchors: Tensor, num_nodes: int) -> Tensor:
+    """``(N, k)`` bool: which entries of the neighbour table are anchors (counted once, in the
+    anchor block of :func:`sparse_self_block`)."""
+    is_anchor = torch.zeros(num_nodes, dtype=torch.bool, device=neighbours.device)
+    is_anchor[anchors] = True
+    return is_anchor[neighbours]
+
+
 def sparse_self_block(block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tensor],
-                      neighbours: Tensor, anchors: Tensor) -> Tensor:
+                      neighbours: Tensor, anchors: Tensor,
+                      duplicates: Tensor | None = None) -> Tensor:
     """``block(x, rotation)`` with keypoint ``i`` attending to ``neighbours[i]`` (``(N, k)``)
-    and the ``anchors`` (``(A,)``), and each anchor to every keypoint (module docstring)."""
+    and the ``anchors`` (``(A,)``), and each anchor to every keypoint (module docstring).
+    ``duplicates``: :func:`anchor_neighbours` of the graph (computed here when None)."""
     n, k = neighbours.shape
     heads = block.num_heads
     cos, sin = rotation
@@ -184,10 +194,10 @@ def sparse_self_block(block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tenso
     value_n = value.index_select(0, flat).view(n, k, heads, -1)
     logits_n = torch.einsum("nhc,nkhc->nhk", query * scale, key_n)  # (N, H, k)
     if anchors.numel():
-        is_anchor = torch.zeros(n, dtype=torch.bool, device=x.device)
-        is_anchor[anchors] = True
+        if duplicates is None:
+            duplicates = anchor_neighbours(neighbours, anchors, n)
         # an anchor among the neighbours is counted once, in the anchor block
-        logits_n = logits_n.masked_fill(is_anchor[neighbours][:, None, :], -math.inf)
+        logits_n = logits_n.masked_fill(duplicates[:, None, :], -math.inf)
         query_h = query.transpose(0, 1)  # (H, N, C)
         key_h, value_h = key.transpose(0, 1), value.transpose(0, 1)
         key_a, value_a = key_h[:, anchors], value_h[:, anchors]  # (H, A, C)
@@ -377,15 +387,18 @@ class DynamicGlueLG(LightGlue):
 
     # Model --------------------------------------------------------------------------------------
 
-    def _self_graph(self, keypoints: Tensor, scores: Tensor | None) -> tuple[Tensor, Tensor] | None:
-        """``(neighbours (N, k), anchors (A,))`` of one image, None for dense self attention."""
+    def _self_graph(self, keypoints: Tensor, scores: Tensor | None
+                    ) -> tuple[Tensor, Tensor, Tensor] | None:
+        """``(neighbours (N, k), anchors (A,), duplicates (N, k))`` of one image (built once
+        per set of points, used by every layer), None for dense self attention."""
         if self.self_graph == "dense":
             return None
-        return (knn_table(keypoints, self.k_self),
-                select_anchors(keypoints, scores, self.num_anchors, self.anchors))
+        neighbours = knn_table(keypoints, self.k_self)
+        anchors = select_anchors(keypoints, scores, self.num_anchors, self.anchors)
+        return neighbours, anchors, anchor_neighbours(neighbours, anchors, keypoints.shape[0])
 
     def _self(self, block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tensor],
-              graph: tuple[Tensor, Tensor] | None) -> Tensor:
+              graph: tuple[Tensor, Tensor, Tensor] | None) -> Tensor:
         if graph is None:
             return block(x, rotation)
         return sparse_self_block(block, x, rotation, *graph)
