@@ -5,9 +5,21 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dg_plugin.batching import ensure_batched
+
+
+def attention(query: Tensor, key: Tensor, value: Tensor) -> Tensor:
+    """Scaled dot-product attention of heads ``(H, N, C)`` over ``(H, M, C)`` -> ``(H, N, C)``.
+
+    Called as a batch of one: PyTorch's fused (flash) CPU kernel takes only 4-D inputs, and a
+    3-D call falls back to the reference path that materialises the ``N x M`` weights, which is
+    4x slower at 2048 keypoints (``bench/bench_timing.py``: the zoo's LightGlue beside kornia's).
+    """
+    return F.scaled_dot_product_attention(query[None], key[None], value[None])[0]
+
 
 # Keypoints may lie this many pixels outside [0, W] x [0, H]: covers both the pixel-centre
 # ([-0.5, W - 0.5]) and the pixel-corner ([0, W]) conventions plus sub-pixel refinement.

@@ -60,7 +60,7 @@ from dg_plugin.geometry import (cross_edge_features, normalize_keypoints, symmet
 from dg_plugin.graph import (cross_topk_edges, descriptor_similarity, mutual_nearest_matches,
                              self_knn_edges)
 from dg_plugin.losses import batch_nll_loss, token_confidence_loss
-from dg_plugin.models.base import check_pair_inputs
+from dg_plugin.models.base import attention, check_pair_inputs
 from dg_plugin.models.dynamicglue import EDGE_DIM, scale_edge_features
 from dg_plugin.models.lightglue import (ARCHITECTURE_FIELDS, CrossBlock, LightGlue, SelfBlock,
                                         normalize_keypoints_lightglue, pretrained_config,
@@ -205,7 +205,7 @@ def sparse_self_block(block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tenso
         weights = torch.softmax(torch.cat([logits_n, logits_a.transpose(0, 1)], -1), -1)
         context = (torch.einsum("nhk,nkhc->nhc", weights[..., :k], value_n)
                    + (weights[..., k:].transpose(0, 1) @ value_a).transpose(0, 1))
-        dense = F.scaled_dot_product_attention(query_h[:, anchors], key_h, value_h)  # (H, A, C)
+        dense = attention(query_h[:, anchors], key_h, value_h)  # (H, A, C)
         context = context.index_copy(0, anchors, dense.transpose(0, 1))
     else:
         context = torch.einsum("nhk,nkhc->nhc", torch.softmax(logits_n, -1), value_n)

@@ -51,7 +51,8 @@ from torch import Tensor, nn
 
 from dg_plugin.batching import ensure_batched, pair_slices
 from dg_plugin.losses import deep_supervision_nll_loss, nll_loss, token_confidence_loss
-from dg_plugin.models.base import Matcher, check_heads, check_pair_inputs, input_projection
+from dg_plugin.models.base import (Matcher, attention, check_heads, check_pair_inputs,
+                                   input_projection)
 from dg_plugin.models.dynamicglue import AssignmentHead, mutual_matches
 
 
@@ -120,7 +121,7 @@ class SelfBlock(nn.Module):
         """``x (N, d)`` and the rotation of its keypoints -> updated ``(N, d)``."""
         query = rotate(self._heads(self.query(x)), rotation)
         key = rotate(self._heads(self.key(x)), rotation)
-        context = F.scaled_dot_product_attention(query, key, self._heads(self.value(x)))
+        context = attention(query, key, self._heads(self.value(x)))
         message = self.merge(context.transpose(0, 1).flatten(-2))
         return x + self.ffn(torch.cat([x, message], -1))
 
@@ -143,8 +144,8 @@ class CrossBlock(nn.Module):
         """``x0 (N, d)``, ``x1 (M, d)`` -> both updated."""
         qk0, qk1 = self._heads(self.query_key(x0)), self._heads(self.query_key(x1))
         value0, value1 = self._heads(self.value(x0)), self._heads(self.value(x1))
-        context0 = F.scaled_dot_product_attention(qk0, qk1, value1)
-        context1 = F.scaled_dot_product_attention(qk1, qk0, value0)
+        context0 = attention(qk0, qk1, value1)
+        context1 = attention(qk1, qk0, value0)
         message0 = self.merge(context0.transpose(0, 1).flatten(-2))
         message1 = self.merge(context1.transpose(0, 1).flatten(-2))
         return (x0 + self.ffn(torch.cat([x0, message0], -1)),

@@ -31,12 +31,12 @@ import math
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dg_plugin.batching import pair_slices
 from dg_plugin.losses import batch_nll_loss
-from dg_plugin.models.base import Matcher, check_heads, check_pair_inputs, input_projection
+from dg_plugin.models.base import (Matcher, attention, check_heads, check_pair_inputs,
+                                   input_projection)
 from dg_plugin.models.dynamicglue import mutual_matches
 
 
@@ -103,9 +103,8 @@ class MultiHeadAttention(nn.Module):
         """``x (N, d)`` attends to ``source (S, d)`` -> messages ``(N, d)`` (0 when S = 0)."""
         if source.shape[0] == 0:
             return self.merge(torch.zeros_like(x))
-        context = F.scaled_dot_product_attention(self._heads(self.query(x)),
-                                                 self._heads(self.key(source)),
-                                                 self._heads(self.value(source)))
+        context = attention(self._heads(self.query(x)), self._heads(self.key(source)),
+                            self._heads(self.value(source)))
         return self.merge(context.transpose(0, 1).flatten(-2))
 
 
