@@ -2,7 +2,7 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed
 
-.PHONY: setup train test test-all bench release release-lg clean
+.PHONY: setup train test test-all bench bench-e2e release release-lg release-xfeat clean
 
 setup: $(STAMP)
 
@@ -28,6 +28,10 @@ test-all: setup
 bench: setup
 	$(PY) bench/bench.py $(ARGS)
 
+# Extraction + matching per frame pair, end to end (docs/benchmark.md "End to end").
+bench-e2e: setup
+	$(PY) bench/end_to_end.py $(ARGS)
+
 # The shipped release model dynamicglue-disk (docs/models/dynamicglue-disk.md): the three stages, resumable, then
 # export into dg_plugin/pretrained/dynamicglue-disk. ARGS="trainer=gpu" on a GPU. First the
 # wallpaper photographs of stage 1b (apt-get download of two Debian packages; a setup step).
@@ -39,6 +43,11 @@ release: setup
 # on the street scenes and photographs in one resumable stage, exported as float16.
 release-lg: setup
 	$(PY) tools/release/train_release.py --recipe lg $(ARGS)
+
+# dynamicglue-xfeat (docs/models/dynamicglue-xfeat.md): the authors' LighterGlue fine-tuned by the
+# same recipe on XFeat keypoints, exported into dg_plugin/pretrained/dynamicglue-xfeat.
+release-xfeat: setup
+	$(PY) tools/release/train_release.py --recipe xfeat $(ARGS)
 
 clean:
 	rm -rf .venv logs .pytest_cache

@@ -105,15 +105,28 @@ REAL_COLUMNS = ("pair", "image_set", "model", "variant", "weights", "device", "t
                 "p90_ms", "stop", "kept", "matches", "allocator")
 
 
-def pretrained_kornia_lightglue(variant: str) -> torch.nn.Module:
-    """``kornia.feature.LightGlue`` with the authors' DISK weights (``dg_plugin.weights``, no
-    download) in mode ``variant`` (:data:`LIGHTGLUE_MODES`)."""
+def pretrained_kornia_lightglue(variant: str, weights: str = "disk") -> torch.nn.Module:
+    """``kornia.feature.LightGlue`` with the authors' weights ``weights`` (a key of
+    :data:`dg_plugin.models.lightglue.PRETRAINED`: ``disk`` or ``xfeat``'s LighterGlue, read by
+    ``dg_plugin.weights``, no download) in mode ``variant``: a key of :data:`LIGHTGLUE_MODES`,
+    or ``"authors"`` for the weights' own inference settings (LighterGlue: no early exit)."""
     from kornia.feature import LightGlue as KorniaLightGlue
 
+    from dg_plugin.models.lightglue import pretrained_config
     from dg_plugin.weights import load_weights
 
-    matcher = KorniaLightGlue(features=None, input_dim=DISK_DIM, **LIGHTGLUE_MODES[variant])
-    state_dict = load_weights("lightglue-disk")
+    preset = pretrained_config(weights)
+    mode = (dict(depth_confidence=preset.depth_confidence,
+                 width_confidence=preset.width_confidence) if variant == "authors"
+            else LIGHTGLUE_MODES[variant])
+    matcher = KorniaLightGlue(features=None, input_dim=preset.input_dim,
+                              descriptor_dim=preset.descriptor_dim, n_layers=preset.n_layers,
+                              num_heads=preset.num_heads, filter_threshold=preset.filter_threshold,
+                              **mode)
+    # LighterGlue's file holds XFeat's extractor too, its matcher under "matcher."
+    state_dict = {key.removeprefix("matcher."): value
+                  for key, value in load_weights(preset.weights_file).items()
+                  if not key.startswith("extractor.")}
     for layer in range(matcher.conf.n_layers):  # the renames of kornia's own loader
         for block in ("self_attn", "cross_attn"):
             state_dict = {key.replace(f"{block}.{layer}.", f"transformers.{layer}.{block}."):
@@ -124,7 +137,7 @@ def pretrained_kornia_lightglue(variant: str) -> torch.nn.Module:
     missing, unexpected = matcher.load_state_dict(state_dict, strict=False)
     buffers = {name for name, _ in matcher.named_buffers()}
     if unexpected or set(missing) - buffers:
-        raise ValueError(f"lightglue-disk does not fit kornia's LightGlue: missing "
+        raise ValueError(f"{preset.weights_file} does not fit kornia's LightGlue: missing "
                          f"{sorted(set(missing) - buffers)}, unexpected {sorted(unexpected)}")
     return matcher.eval()
 

@@ -263,3 +263,59 @@ def test_zoo_name_and_checkpoint_build_without_the_authors_file():
         out = DynamicGlueLG(**conf).eval()(empty)
     assert out["matches1"].tolist() == [-1] * 5 and not math.isnan(
         float(out["log_assignment"][0][-1, :-1].sum()))
+
+
+@pytest.mark.parametrize("weights", ["disk", "xfeat"])
+@torch.no_grad()
+def test_native_kernel_computes_the_reference(real_pair, weights):
+    from dg_plugin import native
+    from dg_plugin.native.sparse import csr_attention
+
+    pair = dict(real_pair)
+    if weights == "xfeat":  # LighterGlue: 64-d input, one head of 96 channels
+        generator = torch.Generator().manual_seed(1)
+        projection = torch.randn(128, 64, generator=generator)
+        for side in "01":
+            pair[f"descriptors{side}"] = F.normalize(pair[f"descriptors{side}"] @ projection,
+                                                     dim=-1)
+    model = DynamicGlueLG(weights=weights, k_self=8, num_anchors=24, k_cross=6,
+                          depth_confidence=-1, width_confidence=0.95).eval()
+    generator = torch.Generator().manual_seed(2)
+    for linear in (*model.edge_logits, *model.edge_values):  # trained-like geometry terms
+        linear.weight.copy_(0.3 * torch.randn(linear.weight.shape, generator=generator))
+    probe = torch.zeros(2, 1, 2)
+    if csr_attention(probe, probe, probe, torch.tensor([0, 1, 1]), torch.tensor([0]),
+                     1.0) is None:
+        pytest.skip("no C compiler: the native kernels are not built here")
+    assert model._native()
+    out = model(pair)
+    with native.disabled():
+        reference = model(pair)
+    # float32 rounding through the layers (the kernel sums in another order): relative 1e-5
+    torch.testing.assert_close(out["log_assignment"][0], reference["log_assignment"][0],
+                               atol=1e-3, rtol=1e-4)
+    assert torch.equal(out["matches0"], reference["matches0"])
+    assert torch.equal(out["layers0"], reference["layers0"])  # the same points were pruned
+    assert (out["layers0"] < model.n_layers).any()
+
+
+def test_native_csr_attention_by_hand():
+    from dg_plugin.native.sparse import csr_attention, csr_rowptr
+
+    query = torch.tensor([[[1.0, 0.0]], [[0.0, 2.0]], [[5.0, 5.0]]])  # (3 targets, 1 head, 2)
+    key = torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]]])
+    value = torch.tensor([[[10.0, 0.0]], [[0.0, 10.0]]])
+    # target 0 <- sources 0, 1; target 1 <- source 1; target 2: no edges
+    rowptr, cols = csr_rowptr(torch.tensor([0, 0, 1]), 3), torch.tensor([0, 1, 1])
+    assert rowptr.tolist() == [0, 2, 3, 3]
+    features = torch.tensor([[1.0], [0.0], [2.0]])
+    out = csr_attention(query, key, value, rowptr, cols, 1.0, features,
+                        torch.tensor([[0.5]]), torch.tensor([[1.0], [-1.0]]))
+    if out is None:
+        pytest.skip("no C compiler: the native kernels are not built here")
+    # target 0: logits 1 + 0.5 and 0 + 0 -> weights sigmoid(1.5), 1 - sigmoid(1.5); the
+    # value term adds (1, -1) times the weighted feature sum
+    a = 1 / (1 + math.exp(-1.5))
+    torch.testing.assert_close(out[0, 0], torch.tensor([10 * a + a, 10 * (1 - a) - a]))
+    torch.testing.assert_close(out[1, 0], torch.tensor([0.0 + 2.0, 10.0 - 2.0]))
+    assert out[2].abs().max() == 0

@@ -53,3 +53,27 @@ def test_comparison_files_are_read_with_the_total_correct_count(load_tool, tmp_p
     assert rows == {"cand": {"AUC@20": 90.5, "P": 97.25, "correct": 1234.0}}
     with pytest.raises(FileNotFoundError, match="without --no-run"):
         gates.read_comparison(tmp_path / "missing.csv")
+
+
+def test_xfeat_gates_compare_lighterglue_on_every_vo_sequence(load_tool):
+    gates = load_tool("release_gates")
+    street, photos, vo = tables(candidate_auc=89.2, candidate_correct_2048=3700.0)
+    rename = {BASE: gates.BASELINES["xfeat"]}
+
+    def renamed(table):
+        return {rename.get(model, model): value for model, value in table.items()}
+    street, vo = renamed(street), renamed(vo)
+    photos = {n: renamed(table) for n, table in photos.items()}
+    vo["cand"]["street_low"] = 0.55  # worse than LighterGlue's 0.5, better than MNN's 1.0
+    rows = {row["gate"]: row for row in gates.gate_rows(
+        street, photos, vo, "cand", baseline=gates.BASELINES["xfeat"],
+        vo_versus_baseline=gates.VO_VERSUS_BASELINE["xfeat"])}
+    assert rows["street AUC@20"]["baseline"] == 90.0
+    assert not rows["VO ATE street_low (m)"]["passed"]       # 0.55 > 0.5
+    assert rows["VO ATE street_low (m) vs MNN"]["passed"]
+    assert not rows["VO ATE street_medium (m)"]["passed"]    # 0.7 > 0.6
+    assert rows["VO ATE street_high (m)"]["passed"]           # 0.7 <= 0.8
+    # the DISK rules leave street_low to the MNN gate
+    disk = {row["gate"] for row in gates.gate_rows(
+        street, photos, vo, "cand", baseline=gates.BASELINES["xfeat"])}
+    assert "VO ATE street_low (m)" not in disk

@@ -50,7 +50,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 from torch_geometric.utils import softmax as grouped_softmax
 
@@ -65,6 +64,7 @@ from dg_plugin.models.dynamicglue import EDGE_DIM, scale_edge_features
 from dg_plugin.models.lightglue import (ARCHITECTURE_FIELDS, CrossBlock, LightGlue, SelfBlock,
                                         normalize_keypoints_lightglue, pretrained_config,
                                         rotate)
+from dg_plugin.native.sparse import csr_attention, csr_rowptr
 
 SELF_GRAPHS = ("knn_anchors", "dense")
 ANCHOR_RULES = ("score", "spread")
@@ -175,12 +175,27 @@ def anchor_neighbours(neighbours: Tensor, anchors: Tensor, num_nodes: int) -> Te
     return is_anchor[neighbours]
 
 
+def self_csr(neighbours: Tensor, anchors: Tensor, duplicates: Tensor) -> tuple[Tensor, Tensor]:
+    """The self graph of :func:`sparse_self_block` as CSR ``(rowptr (N + 1,), cols (E,))``:
+    each keypoint's neighbours (an anchor among them once, as an anchor) then the anchors; the
+    anchors' own rows are empty (their attention is dense)."""
+    n, k = neighbours.shape
+    table = torch.cat([neighbours, anchors.expand(n, -1)], 1)
+    keep = torch.cat([~duplicates, duplicates.new_ones(n, anchors.numel())], 1)
+    keep[anchors] = False
+    counts = keep.sum(1)
+    return torch.cat([counts.new_zeros(1), counts.cumsum(0)]), table[keep]
+
+
 def sparse_self_block(block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tensor],
                       neighbours: Tensor, anchors: Tensor,
-                      duplicates: Tensor | None = None) -> Tensor:
+                      duplicates: Tensor | None = None,
+                      csr: tuple[Tensor, Tensor] | None = None) -> Tensor:
     """``block(x, rotation)`` with keypoint ``i`` attending to ``neighbours[i]`` (``(N, k)``)
     and the ``anchors`` (``(A,)``), and each anchor to every keypoint (module docstring).
-    ``duplicates``: :func:`anchor_neighbours` of the graph (computed here when None)."""
+    ``duplicates``: :func:`anchor_neighbours` of the graph (computed here when None); ``csr``:
+    :func:`self_csr` of the graph, for the C kernel (:mod:`dg_plugin.native.sparse`), which
+    then runs where it can (inference on a CPU) in place of the gathers below."""
     n, k = neighbours.shape
     heads = block.num_heads
     cos, sin = rotation
@@ -189,6 +204,15 @@ def sparse_self_block(block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tenso
     key = rotate(_rows(block.key, x, heads), rotation)
     value = _rows(block.value, x, heads)
     scale = query.shape[-1] ** -0.5
+    if csr is not None:
+        context = csr_attention(query, key, value, *csr, scale)
+        if context is not None:
+            if anchors.numel():
+                query_h, key_h, value_h = (t.transpose(0, 1) for t in (query, key, value))
+                dense = attention(query_h[:, anchors], key_h, value_h)  # (H, A, C)
+                context[anchors] = dense.transpose(0, 1)
+            message = block.merge(context.flatten(-2))
+            return x + block.ffn(torch.cat([x, message], -1))
     flat = neighbours.reshape(-1)
     key_n = key.index_select(0, flat).view(n, k, heads, -1)
     value_n = value.index_select(0, flat).view(n, k, heads, -1)
@@ -211,6 +235,36 @@ def sparse_self_block(block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tenso
         context = torch.einsum("nhk,nkhc->nhc", torch.softmax(logits_n, -1), value_n)
     message = block.merge(context.flatten(-2))
     return x + block.ffn(torch.cat([x, message], -1))
+
+
+def native_cross_block(block: CrossBlock, x0: Tensor, x1: Tensor, index0: Tensor,
+                       index1: Tensor, features: tuple[Tensor, Tensor] | None = None,
+                       logit_weight: Tensor | None = None, value_weight: Tensor | None = None
+                       ) -> tuple[Tensor, Tensor] | None:
+    """:func:`sparse_cross_block` by the C kernel (:mod:`dg_plugin.native.sparse`), from the
+    edge features ``features = (to0, to1)`` (``(E, F)`` each) and the bias-free projections'
+    weights; None where the kernel cannot run (the caller then runs the reference).
+    ``index0`` must be sorted (as :func:`union_cross_edges` returns it)."""
+    n, m = x0.shape[0], x1.shape[0]
+    heads = block.num_heads
+    qk0, qk1 = _rows(block.query_key, x0, heads), _rows(block.query_key, x1, heads)
+    value0, value1 = _rows(block.value, x0, heads), _rows(block.value, x1, heads)
+    scale = qk0.shape[-1] ** -0.5
+    to0, to1 = features if features is not None else (None, None)
+    context0 = csr_attention(qk0, qk1, value1, csr_rowptr(index0, n), index1, scale, to0,
+                             logit_weight, value_weight)
+    if context0 is None:
+        return None
+    order = torch.argsort(index1, stable=True)
+    context1 = csr_attention(qk1, qk0, value0, csr_rowptr(index1[order], m), index0[order],
+                             scale, None if to1 is None else to1[order].contiguous(),
+                             logit_weight, value_weight)
+    if context1 is None:
+        return None
+    message0 = block.merge(context0.flatten(-2))
+    message1 = block.merge(context1.flatten(-2))
+    return (x0 + block.ffn(torch.cat([x0, message0], -1)),
+            x1 + block.ffn(torch.cat([x1, message1], -1)))
 
 
 def sparse_cross_block(block: CrossBlock, x0: Tensor, x1: Tensor, index0: Tensor, index1: Tensor,
@@ -365,12 +419,13 @@ class DynamicGlueLG(LightGlue):
         return {"points0": points0, "points1": points1, "fundamental": fundamental,
                 "weight_sum": weight_sum, "dt": dt}
 
-    def _edge_terms(self, layer: int, geometry: dict[str, Any] | None, kept0: Tensor,
-                    kept1: Tensor, index0: Tensor, index1: Tensor) -> list[Tensor | None]:
-        """``bias_to0, bias_to1, value_to0, value_to1`` of :func:`sparse_cross_block` for the
-        edges ``(index0, index1)`` among the kept keypoints ``kept0/1`` (original indices)."""
+    def _edge_features(self, geometry: dict[str, Any] | None, kept0: Tensor, kept1: Tensor,
+                       index0: Tensor, index1: Tensor) -> tuple[Tensor, Tensor] | None:
+        """The scaled features ``(to0, to1)`` (``(E, 5)`` each) of the edges ``(index0,
+        index1)`` among the kept keypoints ``kept0/1`` (original indices), into image 0 and
+        into image 1; None without edge features."""
         if geometry is None:
-            return [None] * 4
+            return None
         with torch.no_grad():
             edges = torch.stack([kept0[index0], kept1[index1]])
             # features of the edges into image 1 (source in 0) and into image 0 (source in 1)
@@ -379,7 +434,15 @@ class DynamicGlueLG(LightGlue):
                 geometry["fundamental"], geometry["weight_sum"], geometry["dt"],
                 eps=self.epipolar_eps, fallback_distance=self.fallback_distance,
                 max_distance=self.max_distance)
-            to0, to1 = scale_edge_features(to0), scale_edge_features(to1)
+            return scale_edge_features(to0), scale_edge_features(to1)
+
+    def _edge_terms(self, layer: int, features: tuple[Tensor, Tensor] | None
+                    ) -> list[Tensor | None]:
+        """``bias_to0, bias_to1, value_to0, value_to1`` of :func:`sparse_cross_block` from
+        :meth:`_edge_features`."""
+        if features is None:
+            return [None] * 4
+        to0, to1 = features
         heads, channels = self.num_heads, self.descriptor_dim // self.num_heads
         logits, values = self.edge_logits[layer], self.edge_values[layer]
         return [logits(to0), logits(to1), values(to0).view(-1, heads, channels),
@@ -388,17 +451,30 @@ class DynamicGlueLG(LightGlue):
     # Model --------------------------------------------------------------------------------------
 
     def _self_graph(self, keypoints: Tensor, scores: Tensor | None
-                    ) -> tuple[Tensor, Tensor, Tensor] | None:
-        """``(neighbours (N, k), anchors (A,), duplicates (N, k))`` of one image (built once
-        per set of points, used by every layer), None for dense self attention."""
+                    ) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor] | None] | None:
+        """``(neighbours (N, k), anchors (A,), duplicates (N, k), csr)`` of one image (built
+        once per set of points, used by every layer; ``csr``: :func:`self_csr` where the C
+        kernel runs, else None), None for dense self attention."""
         if self.self_graph == "dense":
             return None
         neighbours = knn_table(keypoints, self.k_self)
         anchors = select_anchors(keypoints, scores, self.num_anchors, self.anchors)
-        return neighbours, anchors, anchor_neighbours(neighbours, anchors, keypoints.shape[0])
+        duplicates = anchor_neighbours(neighbours, anchors, keypoints.shape[0])
+        csr = None
+        if self._native():
+            csr = self_csr(neighbours, anchors, duplicates)
+        return neighbours, anchors, duplicates, csr
+
+    def _native(self) -> bool:
+        """Whether the C kernels may run the attention: inference (no autograd) on a CPU in
+        float32 (:mod:`dg_plugin.native.sparse`; elsewhere the PyTorch reference runs)."""
+        weight = self.layers[0].cross_block.value.weight
+        return (not self.training and not torch.is_grad_enabled()
+                and weight.device.type == "cpu" and weight.dtype == torch.float32)
 
     def _self(self, block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tensor],
-              graph: tuple[Tensor, Tensor, Tensor] | None) -> Tensor:
+              graph: tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor] | None] | None
+              ) -> Tensor:
         if graph is None:
             return block(x, rotation)
         return sparse_self_block(block, x, rotation, *graph)
@@ -423,6 +499,7 @@ class DynamicGlueLG(LightGlue):
         graph0 = self._self_graph(keypoints0, scores0)
         graph1 = self._self_graph(keypoints1, scores1)
         adaptive = self._adaptive()
+        native = self._native()
         early_stop = adaptive and self.depth_confidence > 0
         prune = adaptive and self.width_confidence > 0
         index0 = torch.arange(n, device=x0.device)
@@ -434,8 +511,17 @@ class DynamicGlueLG(LightGlue):
             x0 = self._self(block.self_block, x0, rotation0, graph0)
             x1 = self._self(block.self_block, x1, rotation1, graph1)
             edge0, edge1 = union_cross_edges(x0.detach(), x1.detach(), self.k_cross)
-            terms = self._edge_terms(layer, geometry, index0, index1, edge0, edge1)
-            x0, x1 = sparse_cross_block(block.cross_block, x0, x1, edge0, edge1, *terms)
+            features = self._edge_features(geometry, index0, index1, edge0, edge1)
+            crossed = None
+            if native:
+                crossed = native_cross_block(
+                    block.cross_block, x0, x1, edge0, edge1, features,
+                    *((self.edge_logits[layer].weight, self.edge_values[layer].weight)
+                      if features is not None else (None, None)))
+            if crossed is None:
+                crossed = sparse_cross_block(block.cross_block, x0, x1, edge0, edge1,
+                                             *self._edge_terms(layer, features))
+            x0, x1 = crossed
             stop_here, keep0, keep1 = self._after_layer(layer, x0, x1, n + m, adaptive,
                                                         early_stop, prune, per_layer, tokens)
             if stop_here:

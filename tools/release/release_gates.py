@@ -1,4 +1,4 @@
-"""The release gates of the shipped DISK models (docs/models/) in one table.
+"""The release gates of the shipped models (docs/models/) in one table.
 
 ::
 
@@ -8,10 +8,13 @@
     python tools/release/release_gates.py --no-run                     # tabulate existing results
     python tools/release/release_gates.py --candidate dynamicglue_cpu \
         --candidate-arg ckpts.dynamicglue_cpu=<run>               # a trained checkpoint
+    python tools/release/release_gates.py --features xfeat --candidate dynamicglue_xfeat \
+        --out logs/release/xfeat/gates                                   # dynamicglue-xfeat
 
-Each comparison is one Hydra multirun of MNN, the authors' LightGlue (``lightglue_pretrained``,
-adaptive as shipped) and the candidate, on DISK, in fixed sweep folders under ``--out``
-(default ``logs/release/disk/gates``):
+Each comparison is one Hydra multirun of MNN, the authors' matcher for the features
+(``--features disk``: LightGlue, ``lightglue_pretrained``, adaptive as shipped; ``xfeat``:
+LighterGlue, ``lighterglue_pretrained``, with its authors' settings) and the candidate, on the
+same keypoints, in fixed sweep folders under ``--out`` (default ``logs/release/<features>/gates``):
 
 - ``street/``: ``eval.py data=street`` (the street test split, 112 pairs, 512 keypoints);
 - ``homography_<N>/``: ``eval.py data=homography`` (60 pairs of 3 photographs never trained
@@ -27,7 +30,10 @@ release can be made again: ``--auc-margin 3 --correct-share 0.8 --photo-keypoint
 - photographs at every ``N``: correct matches (``test/num_correct``, within 3 px of the true
   homography) at least ``--correct-share`` (90%) of LightGlue's, P (the mean over pairs) at
   least its;
-- VO: ATE (4-DoF RMSE) at most LightGlue's on medium and high, below MNN's on all three.
+- VO: ATE (4-DoF RMSE) at most LightGlue's on medium and high, below MNN's on all three
+  (XFeat: at most LighterGlue's on all three).
+
+"LightGlue" above means the authors' matcher of ``--features``.
 
 Writes ``gates.md`` and ``gates.json`` into ``--out`` and prints the table.
 """
@@ -43,7 +49,11 @@ from pathlib import Path
 from typing import Any, Sequence
 
 ROOT = Path(__file__).resolve().parents[2]
-BASELINE = "lightglue_pretrained"
+BASELINES = {"disk": "lightglue_pretrained", "xfeat": "lighterglue_pretrained"}
+BASELINE = BASELINES["disk"]
+# Sequences whose VO ATE must be at most the baseline's (every one must also beat MNN's).
+VO_VERSUS_BASELINE = {"disk": ("street_medium", "street_high"),
+                      "xfeat": ("street_low", "street_medium", "street_high")}
 SEQUENCES = ("street_low", "street_medium", "street_high")
 
 
@@ -53,16 +63,17 @@ def run(command: list[str]) -> None:
 
 
 def run_comparisons(out: Path, models: str, extra: Sequence[str],
-                    photo_keypoints: Sequence[int], vo: bool = True) -> None:
+                    photo_keypoints: Sequence[int], vo: bool = True,
+                    features: str = "disk") -> None:
     """The multiruns of ``models`` (comma-separated ``model=`` choices) into ``out``."""
-    run([sys.executable, "eval.py", "-m", f"model={models}", "data=street", "features=disk",
+    run([sys.executable, "eval.py", "-m", f"model={models}", "data=street", f"features={features}",
          f"hydra.sweep.dir={out / 'street'}", *extra])
     for n in photo_keypoints:
         run([sys.executable, "eval.py", "-m", f"model={models}", "data=homography",
-             "features=disk", f"features.max_keypoints={n}",
+             f"features={features}", f"features.max_keypoints={n}",
              f"hydra.sweep.dir={out / f'homography_{n}'}", *extra])
     if vo:
-        run([sys.executable, "vo.py", "-m", f"model={models}", "data=street", "features=disk",
+        run([sys.executable, "vo.py", "-m", f"model={models}", "data=street", f"features={features}",
              f"hydra.sweep.dir={out / 'vo'}", *extra])
 
 
@@ -95,7 +106,10 @@ def read_vo(folder: Path) -> dict[str, dict[str, float]]:
 
 
 def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate: str,
-              auc_margin: float = 1.0, correct_share: float = 0.9) -> list[dict[str, Any]]:
+              auc_margin: float = 1.0, correct_share: float = 0.9,
+              baseline: str = BASELINE,
+              vo_versus_baseline: Sequence[str] = VO_VERSUS_BASELINE["disk"]
+              ) -> list[dict[str, Any]]:
     """The gate table: one row per gate with both values, the rule and whether it passed.
 
     Args:
@@ -105,12 +119,15 @@ def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate:
         candidate: the gated model's name in the tables.
         auc_margin: the largest AUC@20 shortfall against LightGlue, points.
         correct_share: the smallest share of LightGlue's correct photograph matches.
+        baseline: the reference model's name in the tables; each row holds its value under
+            the key ``"baseline"``.
+        vo_versus_baseline: the sequences whose ATE must be at most the baseline's.
     """
-    s_c, s_l = street[candidate], street[BASELINE]
+    s_c, s_l = street[candidate], street[baseline]
     rows: list[dict[str, Any]] = []
 
     def add(name: str, value: float, reference: float, rule: str, passed: bool) -> None:
-        rows.append({"gate": name, "candidate": value, BASELINE: reference, "rule": rule,
+        rows.append({"gate": name, "candidate": value, "baseline": reference, "rule": rule,
                      "passed": bool(passed)})
 
     for key in ("M_mov", "K_mov"):
@@ -122,28 +139,29 @@ def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate:
         s_c["AUC@20"] >= s_l["AUC@20"] - auc_margin)
     add("street P (%)", s_c["P"], s_l["P"], ">= LightGlue's", s_c["P"] >= s_l["P"])
     for n, table in sorted(photos.items()):
-        h_c, h_l = table[candidate], table[BASELINE]
+        h_c, h_l = table[candidate], table[baseline]
         correct_c, correct_l = h_c["correct"], h_l["correct"]
         add(f"photos @{n} correct matches", correct_c, correct_l,
             f">= {100 * correct_share:.0f}% of LightGlue's ({correct_share * correct_l:.0f}); "
             f"{100 * correct_c / correct_l:.0f}% of it", correct_c >= correct_share * correct_l)
         add(f"photos @{n} P (%)", h_c["P"], h_l["P"], ">= LightGlue's", h_c["P"] >= h_l["P"])
     for sequence in SEQUENCES if vo is not None else ():
-        ate_c, ate_l, ate_m = vo[candidate][sequence], vo[BASELINE][sequence], vo["mnn"][sequence]
-        if sequence != "street_low":
+        ate_c, ate_l, ate_m = vo[candidate][sequence], vo[baseline][sequence], vo["mnn"][sequence]
+        if sequence in vo_versus_baseline:
             add(f"VO ATE {sequence} (m)", ate_c, ate_l, "<= LightGlue's", ate_c <= ate_l)
         rows.append({"gate": f"VO ATE {sequence} (m) vs MNN", "candidate": ate_c,
-                     BASELINE: ate_l, "rule": f"< MNN's ({ate_m:.3f})", "passed": ate_c < ate_m})
+                     "baseline": ate_l, "rule": f"< MNN's ({ate_m:.3f})", "passed": ate_c < ate_m})
     return rows
 
 
-def markdown(rows: list[dict[str, Any]], candidate: str) -> str:
-    lines = [f"| gate | {candidate} | LightGlue (authors', adaptive) | rule | passed |",
+def markdown(rows: list[dict[str, Any]], candidate: str,
+             baseline_label: str = "LightGlue (authors', adaptive)") -> str:
+    lines = [f"| gate | {candidate} | {baseline_label} | rule | passed |",
              "|---|---|---|---|---|"]
     for row in rows:
         digits = 3 if row["gate"].startswith("VO") else 0 if "correct" in row["gate"] else 2
         lines.append(f"| {row['gate']} | {row['candidate']:.{digits}f} | "
-                     f"{row[BASELINE]:.{digits}f} | "
+                     f"{row['baseline']:.{digits}f} | "
                      f"{row['rule']} | {'yes' if row['passed'] else '**no**'} |")
     return "\n".join(lines) + "\n"
 
@@ -151,7 +169,10 @@ def markdown(rows: list[dict[str, Any]], candidate: str) -> str:
 def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default=str(ROOT / "logs" / "release" / "disk" / "gates"))
+    parser.add_argument("--features", default="disk", choices=sorted(BASELINES),
+                        help="keypoints of every run; picks the authors' matcher compared")
+    parser.add_argument("--out", default=None,
+                        help="sweep folder (default: logs/release/<features>/gates)")
     parser.add_argument("--candidate", default="dynamicglue_disk",
                         help="model= choice(s) gated, comma-separated")
     parser.add_argument("--runs", default=None,
@@ -176,11 +197,13 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         photo_keypoints = [int(v) for v in args.photo_keypoints.split(",") if v]
     except ValueError:
         parser.error(f"--photo-keypoints: {args.photo_keypoints!r} is not a list of integers")
-    out = Path(args.out).resolve()
+    baseline = BASELINES[args.features]
+    out = Path(args.out or ROOT / "logs" / "release" / args.features / "gates").resolve()
     candidates = [c for c in args.candidate.split(",") if c]
     if not args.no_run:
-        run_comparisons(out, args.runs or ",".join(["mnn", BASELINE, *candidates]),
-                        args.candidate_arg, photo_keypoints, vo=not args.skip_vo)
+        run_comparisons(out, args.runs or ",".join(["mnn", baseline, *candidates]),
+                        args.candidate_arg, photo_keypoints, vo=not args.skip_vo,
+                        features=args.features)
     folders = [out, *(path.resolve() for path in args.extra_out)]
 
     def merged(read, relative: str) -> dict:
@@ -200,16 +223,19 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     if vo is not None:
         tables["vo"] = vo
     for name, table in tables.items():
-        for model in ("mnn", BASELINE, *candidates):
+        for model in ("mnn", baseline, *candidates):
             if model not in table:
                 raise ValueError(f"{name}: no result of model={model} below "
                                  f"{', '.join(str(f / name) for f in folders)}")
     rows, texts = [], []
     for candidate in candidates:
         candidate_rows = gate_rows(street, photos, vo, candidate, args.auc_margin,
-                                   args.correct_share)
+                                   args.correct_share, baseline,
+                                   VO_VERSUS_BASELINE[args.features])
         rows += [{**row, "model": candidate} for row in candidate_rows]
-        texts.append(markdown(candidate_rows, candidate))
+        texts.append(markdown(candidate_rows, candidate,
+                              "LightGlue (authors', adaptive)" if args.features == "disk"
+                              else "LighterGlue (authors')"))
     text = "\n".join(texts)
     out.mkdir(parents=True, exist_ok=True)
     (out / "gates.md").write_text(text)

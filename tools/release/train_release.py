@@ -1,15 +1,19 @@
-"""Train a shipped DISK model by its recipe (docs/models/), resumably, then export it.
+"""Train a shipped model by its recipe (docs/models/), resumably, then export it.
 
 ::
 
     python tools/release/train_release.py                 # dynamicglue-disk: all stages, export
     python tools/release/train_release.py trainer=gpu     # extra Hydra overrides go to every stage
     python tools/release/train_release.py --recipe lg     # dynamicglue-lg-disk (make release-lg)
+    python tools/release/train_release.py --recipe xfeat  # dynamicglue-xfeat (make release-xfeat)
 
 ``--recipe lg`` (docs/models/dynamicglue-lg-disk.md) is one stage,
 ``release_lg_street_mixed``: from the authors' LightGlue-DISK weights, the street scenes with
 every truly moving keypoint non-matchable and one batch of homography photographs after every
 four street batches; it is exported as float16 to ``dg_plugin/pretrained/dynamicglue-lg-disk``.
+``--recipe xfeat`` (docs/models/dynamicglue-xfeat.md) is the same stage on XFeat keypoints from
+the authors' LighterGlue (``release_xfeat_street_mixed``, run folder
+``logs/release/xfeat/street_mixed``), exported in float32 to ``dg_plugin/pretrained/dynamicglue-xfeat``.
 The rest of this docstring is the ``disk`` recipe.
 
 Stages (``conf/experiment/release_disk_*.yaml``), each in a fixed run folder under
@@ -50,15 +54,23 @@ DEFAULT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-disk"
 LG_STAGES = (("lg_street_mixed", "release_lg_street_mixed"),)
 LG_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-lg-disk"
 LG_FILTER_THRESHOLD = 0.2  # chosen on validation (docs/models/dynamicglue-lg-disk.md)
-RECIPES = {"disk": (STAGES, DEFAULT_OUT), "lg": (LG_STAGES, LG_OUT)}
+# dynamicglue-xfeat (docs/models/dynamicglue-xfeat.md): the lg stage on XFeat keypoints, from
+# the authors' LighterGlue.
+XFEAT_STAGES = (("street_mixed", "release_xfeat_street_mixed"),)
+XFEAT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-xfeat"
+XFEAT_FILTER_THRESHOLD = 0.1  # chosen on validation (docs/models/dynamicglue-xfeat.md)
+# recipe -> (stages, exported folder, run-folder family below logs/release/, threshold, float16)
+RECIPES = {"disk": (STAGES, DEFAULT_OUT, "disk", None, False),
+           "lg": (LG_STAGES, LG_OUT, "disk", LG_FILTER_THRESHOLD, True),
+           "xfeat": (XFEAT_STAGES, XFEAT_OUT, "xfeat", XFEAT_FILTER_THRESHOLD, False)}
 # The operating point of the shipped weights, chosen on the validation splits only
 # (docs/models/dynamicglue-disk.md "Threshold"): the highest threshold of the grid whose street val AUC@20 stays
 # within 3 points of the authors' LightGlue's there (the AUC gate of the release issue).
 RELEASE_FILTER_THRESHOLD = 0.5
 
 
-def stage_dir(log_dir: Path, name: str) -> Path:
-    return log_dir / "release" / "disk" / name
+def stage_dir(log_dir: Path, name: str, family: str = "disk") -> Path:
+    return log_dir / "release" / family / name
 
 
 def best_checkpoint(run_dir: Path) -> Path:
@@ -72,9 +84,9 @@ def best_checkpoint(run_dir: Path) -> Path:
 
 
 def run_stage(name: str, experiment: str, log_dir: Path, overrides: Sequence[str],
-              init_from: Path | None) -> Path:
+              init_from: Path | None, family: str = "disk") -> Path:
     """Run (or resume, or skip) one stage; returns its best checkpoint."""
-    run_dir = stage_dir(log_dir, name)
+    run_dir = stage_dir(log_dir, name, family)
     done = run_dir / "done.json"
     if done.is_file():
         print(f"[release] stage {name}: done ({done}); skipped", flush=True)
@@ -107,27 +119,29 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("overrides", nargs="*", help="Hydra overrides for every stage")
     parser.add_argument("--log-dir", default=str(ROOT / "logs"), help="paths.log_dir")
     parser.add_argument("--recipe", default="disk", choices=sorted(RECIPES),
-                        help="disk: dynamicglue-disk's three stages; lg: dynamicglue-lg-disk")
+                        help="disk: dynamicglue-disk's three stages; lg: dynamicglue-lg-disk; "
+                             "xfeat: dynamicglue-xfeat")
     parser.add_argument("--stages", nargs="*", default=None,
-                        choices=[name for stages, _ in RECIPES.values() for name, _ in stages],
+                        choices=sorted({name for recipe in RECIPES.values()
+                                        for name, _ in recipe[0]}),
                         help="stages to run (default: all of the recipe)")
     parser.add_argument("--out", default=None,
                         help="exported folder of the final weights (default: the recipe's "
                              "shipped folder; '' = no export)")
     parser.add_argument("--filter-threshold", type=float, default=None,
                         help="filter_threshold stored with the exported weights (default: "
-                             f"{RELEASE_FILTER_THRESHOLD} for disk, {LG_FILTER_THRESHOLD} for lg)")
+                             f"{RELEASE_FILTER_THRESHOLD} for disk, {LG_FILTER_THRESHOLD} for lg, "
+                             f"{XFEAT_FILTER_THRESHOLD} for xfeat)")
     parser.add_argument("--revision", default=None, help="model revision recorded on export")
     args = parser.parse_args(argv)
-    stages, default_out = RECIPES[args.recipe]
+    stages, default_out, family, threshold, half = RECIPES[args.recipe]
     stages_run = stages
     if args.stages is None:
         args.stages = [name for name, _ in stages]
     if args.out is None:
         args.out = str(default_out)
     if args.filter_threshold is None:
-        args.filter_threshold = (LG_FILTER_THRESHOLD if args.recipe == "lg"
-                                 else RELEASE_FILTER_THRESHOLD)
+        args.filter_threshold = RELEASE_FILTER_THRESHOLD if threshold is None else threshold
     if not 0.0 <= args.filter_threshold <= 1.0:
         parser.error(f"--filter-threshold: {args.filter_threshold} is not a probability in [0, 1]")
     log_dir = Path(args.log_dir).resolve()
@@ -138,15 +152,16 @@ def main(argv: Sequence[str] | None = None) -> Path:
         init_from = best
         if init_from is None and name != stages_run[0][0]:
             previous = stage_dir(log_dir,
-                                 stages_run[[n for n, _ in stages_run].index(name) - 1][0])
+                                 stages_run[[n for n, _ in stages_run].index(name) - 1][0],
+                                 family)
             init_from = best_checkpoint(previous)
-        best = run_stage(name, experiment, log_dir, args.overrides, init_from)
+        best = run_stage(name, experiment, log_dir, args.overrides, init_from, family)
     if best is not None and args.out:
         from dg_plugin import load_matcher
         from dg_plugin.export import export_matcher
 
         out = export_matcher(load_matcher(str(best), filter_threshold=args.filter_threshold),
-                             args.out, revision=args.revision, half=args.recipe == "lg")
+                             args.out, revision=args.revision, half=half)
         print(f"[release] exported {best} -> {out}", flush=True)
     return best
 
