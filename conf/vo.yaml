@@ -12,6 +12,7 @@ task_name: vo             # names the run folder under logs/
 split: test               # raw_sequences(split): for data=street, test = the graded VO sequences
 sequence_options: null    # keyword arguments of raw_sequences, e.g. {num_frames: 40} (street)
 max_frames: null          # use only the first N frames of every sequence (quick runs)
+cache_features: true      # false: extract every frame inside the loop, so its fps include extraction
 ckpt_path: null           # checkpoint of the matcher of this run (wins over ckpts)
 ckpts:                    # model choice -> checkpoint for multiruns (others: +ckpts.<name>=...)
   lightglue: null

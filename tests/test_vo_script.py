@@ -180,3 +180,17 @@ def test_command_line_matcher_conf_beats_the_checkpoint_as_in_eval(tmp_path):
                            "matcher_overrides={filter_threshold: 0.66}"], tmp_path / "c"),
         "dynamicglue")
     assert matcher.matcher.filter_threshold == 0.66
+
+
+def test_uncached_features_give_the_same_trajectories_and_report_fps(mnn_run, tmp_path):
+    from dg_plugin.vo.run import vo
+
+    report, run_dir, _ = mnn_run
+    uncached = vo(compose_vo(["model=mnn", "cache_features=false"] + SMALL, tmp_path))
+    for name, metrics in uncached["sequences"].items():
+        cached = report["sequences"][name]
+        assert not metrics["features_cached"] and cached["features_cached"]
+        # extraction is deterministic: the cache changes the time, not the answer
+        assert metrics["ate_4dof"]["rmse"] == pytest.approx(cached["ate_4dof"]["rmse"], abs=1e-9)
+        assert metrics["fps"] == pytest.approx(metrics["num_frames"] / metrics["seconds"])
+    assert not any((tmp_path / "cache" / "vo" / "features").rglob("*.npz"))  # nothing cached

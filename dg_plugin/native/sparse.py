@@ -50,8 +50,6 @@ def csr_attention(query: Tensor, key: Tensor, value: Tensor, rowptr: Tensor, col
     tensors = (query, key, value, rowptr, cols, edge_attr, logit_weight, value_weight)
     if library is None or not native.usable(*tensors):
         return None
-    if any(t is not None and t.requires_grad for t in tensors):
-        return None
     n, heads, channels = query.shape
     if (key.shape[1:] != (heads, channels) or value.shape != key.shape
             or rowptr.shape != (n + 1,) or query.dtype != torch.float32

@@ -108,15 +108,24 @@ def build_matcher(cfg: DictConfig, name: str) -> tuple[Any, str | None]:
 
 
 class _Features:
-    """``image -> {keypoints, descriptors}`` numpy, cached per image (datamodules.street)."""
+    """``image -> {keypoints, descriptors}`` numpy, cached per image (datamodules.street);
+    ``cache=False`` extracts every image again (so that the loop's time includes extraction)."""
 
-    def __init__(self, features: Mapping[str, Any], cache_dir: Path) -> None:
+    def __init__(self, features: Mapping[str, Any], cache_dir: Path, cache: bool = True) -> None:
         from datamodules.street import CachedFeatures
 
         self.cached = CachedFeatures(features, cache_dir)
+        self.cache = cache
 
     def __call__(self, image: np.ndarray) -> dict[str, np.ndarray]:
-        return self.cached(image)
+        if self.cache:
+            return self.cached(image)
+        from dg_plugin.features import extract
+
+        options = {k: v for k, v in self.cached.features.items() if k != "name"}
+        out = extract(image, features=self.cached.features["name"], **options)
+        return {key: value.numpy() for key, value in out.items()
+                if key in ("keypoints", "descriptors", "keypoint_scores")}
 
 
 class FirstFrames:
@@ -228,7 +237,8 @@ def vo(cfg: DictConfig) -> dict[str, Any]:
     if cfg.get("max_frames"):
         sequences = [(n, FirstFrames(seq, cfg.max_frames)) for n, seq in sequences]
     features = _Features(OmegaConf.to_container(cfg.features, resolve=True),
-                         Path(cfg.paths.cache_dir) / "vo" / "features")
+                         Path(cfg.paths.cache_dir) / "vo" / "features",
+                         cache=bool(cfg.get("cache_features", True)))
     depth_options = OmegaConf.to_container(cfg.depth, resolve=True)
     odometry = StereoVO(matcher, features, make_depth_source(**depth_options),
                         VOConfig(**OmegaConf.to_container(cfg.odometry, resolve=True)))
@@ -253,6 +263,8 @@ def vo(cfg: DictConfig) -> dict[str, Any]:
         seconds = time.perf_counter() - start
         metrics = evaluate_sequence(result, ground_truth, share, cfg)
         metrics["seconds"] = seconds
+        metrics["fps"] = metrics["num_frames"] / seconds if seconds > 0 else None
+        metrics["features_cached"] = features.cache
         report["sequences"][seq_name] = metrics
         safe_name = re.sub(r"[^A-Za-z0-9._-]+", "_", str(seq_name))  # a file name, not a path
         write_trajectory(output_dir / f"trajectory_{safe_name}.txt", result.timestamps,
@@ -285,6 +297,7 @@ def _summary(sequences: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
             "rpe_translation_pct_mean": mean([r["rpe_mean"]["translation_pct"] for r in rows]),
             "rpe_rotation_deg_per_m_mean": mean([r["rpe_mean"]["rotation_deg_per_m"]
                                                  for r in rows]),
+            "fps_mean": mean([r.get("fps") for r in rows]),
             "tracking_losses": int(sum(r["tracking_losses"] for r in rows)),
             "reinitialisations": int(sum(r["reinitialisations"] for r in rows))}
 
@@ -330,10 +343,11 @@ def write_comparison(sweep_dir: str | Path, baseline: str = "mnn") -> Path:
     lines = [f"# VO comparison ({sweep_dir.name})", "",
              "ATE: RMSE of positions after position + yaw (4-DoF) or SE(3) alignment. RPE: mean "
              "over the sub-trajectory lengths. Dynamic: share of pixels on moving objects. "
-             f"ΔATE: 4-DoF ATE change against {baseline} on the same sequence.", "",
-             "| sequence | dynamic | model | ATE 4-DoF (m) | ATE SE(3) (m) | ΔATE | RPE (%) | "
-             "RPE (deg/m) | lost | inliers on moving (%) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             f"ΔATE: 4-DoF ATE change against {baseline} on the same sequence. fps: frames per "
+             "second of the whole loop (with extraction where cache_features=false, marked *).",
+             "", "| sequence | dynamic | model | ATE 4-DoF (m) | ATE SE(3) (m) | ΔATE | RPE (%) | "
+             "RPE (deg/m) | lost | inliers on moving (%) | fps |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for seq, model, m in rows:
         share = m["dynamic_share"]
         dynamic = m["dynamic_label"] + ("" if share is None else f" ({100 * share:.1f}%)")
@@ -345,7 +359,8 @@ def write_comparison(sweep_dir: str | Path, baseline: str = "mnn") -> Path:
                      f"{_fmt(m['ate_se3']['rmse'])} | {delta} | "
                      f"{_fmt(m['rpe_mean']['translation_pct'], 2)} | "
                      f"{_fmt(m['rpe_mean']['rotation_deg_per_m'], 4)} | "
-                     f"{m['tracking_losses']} | {_fmt(m['inliers_on_moving_pct'], 1)} |")
+                     f"{m['tracking_losses']} | {_fmt(m['inliers_on_moving_pct'], 1)} | "
+                     f"{_fmt(m.get('fps'), 2)}{'' if m.get('features_cached', True) else '*'} |")
     path = sweep_dir / COMPARISON_FILE
     write_atomic(path, "\n".join(lines) + "\n")
     return path
