@@ -115,8 +115,9 @@ def mutual_matches(log_p: Tensor, threshold: float) -> tuple[Tensor, Tensor, Ten
     scores0, scores1 = log_p.new_zeros(n), log_p.new_zeros(m)
     if n == 0 or m == 0:
         return matches0, matches1, scores0, scores1
-    best1 = log_p.argmax(dim=1)
-    best0 = log_p.argmax(dim=0)
+    # max(dim).indices: the first maximum, as argmax, but about 2x faster on a CPU
+    best1 = log_p.max(dim=1).indices
+    best0 = log_p.max(dim=0).indices
     index0 = torch.arange(n, device=log_p.device)
     probability = log_p[index0, best1].exp()
     keep = (best0[best1] == index0) & (probability > threshold)

@@ -547,7 +547,7 @@ class DynamicGlueLG(LightGlue):
         if not adaptive:
             return {"log_assignment": per_layer[-1], "layers": per_layer, "stop": stop,
                     "layers0": layers0, "layers1": layers1, "tokens": tokens}
-        return {"log_assignment": self._pruned_assignment(layer, x0, x1, index0, index1, n, m),
+        return {**self._pruned_assignment(layer, x0, x1, index0, index1, n, m),
                 "layers": None, "stop": stop, "layers0": layers0, "layers1": layers1}
 
     def match(self, data: dict[str, Any]) -> dict[str, Any]:

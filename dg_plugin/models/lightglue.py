@@ -400,7 +400,7 @@ class LightGlue(Matcher):
         if not adaptive:
             return {"log_assignment": per_layer[-1], "layers": per_layer, "stop": stop,
                     "layers0": layers0, "layers1": layers1, "tokens": tokens}
-        return {"log_assignment": self._pruned_assignment(layer, x0, x1, index0, index1, n, m),
+        return {**self._pruned_assignment(layer, x0, x1, index0, index1, n, m),
                 "layers": None, "stop": stop, "layers0": layers0, "layers1": layers1}
 
     def _after_layer(self, layer: int, x0: Tensor, x1: Tensor, num_points: int, adaptive: bool,
@@ -440,13 +440,15 @@ class LightGlue(Matcher):
                            for layer in range(self.n_layers - 1)]}
 
     def _pruned_assignment(self, layer: int, x0: Tensor, x1: Tensor, index0: Tensor,
-                           index1: Tensor, n: int, m: int) -> Tensor:
-        """Head ``layer`` on the kept points ``index0`` / ``index1`` (features ``x0``, ``x1``)
-        in the ``(n + 1, m + 1)`` layout of all points: pruned points are certainly unmatched
-        (``-inf`` rows and columns, dustbin 0)."""
+                           index1: Tensor, n: int, m: int) -> dict[str, Any]:
+        """Head ``layer`` on the kept points ``index0`` / ``index1`` (features ``x0``, ``x1``):
+        ``log_assignment`` in the ``(n + 1, m + 1)`` layout of all points (pruned points are
+        certainly unmatched: ``-inf`` rows and columns, dustbin 0) and, when points were
+        pruned, ``kept``: ``(assignment of the kept points, index0, index1)``, from which
+        :meth:`match` takes the matches (the same ones, without a pass over all points)."""
         kept = self.heads[layer](x0, x1)[0]
         if index0.numel() == n and index1.numel() == m:
-            return kept
+            return {"log_assignment": kept}
         assignment = kept.new_full((n + 1, m + 1), -math.inf)
         assignment[n, m] = 0.0
         assignment[:n, m] = 0.0
@@ -454,7 +456,7 @@ class LightGlue(Matcher):
         assignment[index0[:, None], index1[None, :]] = kept[:-1, :-1]
         assignment[index0, m] = kept[:-1, -1]
         assignment[n, index1] = kept[-1, :-1]
-        return assignment
+        return {"log_assignment": assignment, "kept": (kept, index0, index1)}
 
     def _match_batch_pair(self, data: dict[str, Any], b: int, pair0: slice, pair1: slice
                           ) -> dict[str, Any]:
@@ -483,9 +485,8 @@ class LightGlue(Matcher):
             per_layer.append(result["layers"])
             tokens.append(result.get("tokens"))
             stops.append(result["stop"])
-            matches = mutual_matches(result["log_assignment"][:-1, :-1], self.filter_threshold)
             for key, value in zip(("matches0", "matches1", "matching_scores0",
-                                   "matching_scores1"), matches):
+                                   "matching_scores1"), self._matches(result)):
                 outputs[key].append(value)
             outputs["layers0"].append(result["layers0"])
             outputs["layers1"].append(result["layers1"])
@@ -497,6 +498,21 @@ class LightGlue(Matcher):
                                              for i in range(self.n_layers)]
             pred["token_confidences"] = tokens
         return pred
+
+    def _matches(self, result: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """:func:`mutual_matches` of a pair's result; after pruning, on the kept points only
+        (a pruned point is certainly unmatched), mapped back to all points."""
+        if result.get("kept") is None:
+            return mutual_matches(result["log_assignment"][:-1, :-1], self.filter_threshold)
+        kept, index0, index1 = result["kept"]
+        n, m = result["log_assignment"].shape[0] - 1, result["log_assignment"].shape[1] - 1
+        local0, local1, scores0, scores1 = mutual_matches(kept[:-1, :-1], self.filter_threshold)
+        matches0 = local0.new_full((n,), -1)
+        matches1 = local1.new_full((m,), -1)
+        matches0[index0] = torch.where(local0 >= 0, index1[local0.clamp(min=0)], -1)
+        matches1[index1] = torch.where(local1 >= 0, index0[local1.clamp(min=0)], -1)
+        return (matches0, matches1, scores0.new_zeros(n).index_copy_(0, index0, scores0),
+                scores1.new_zeros(m).index_copy_(0, index1, scores1))
 
     def confidence_targets(self, pred: dict[str, Any]) -> tuple[list[Tensor], list[Tensor]]:
         """Tokens and targets of :func:`dg_plugin.losses.token_confidence_loss`.

@@ -1,5 +1,6 @@
-"""The shipped ``dynamicglue-lg-disk`` (docs/models/dynamicglue-lg-disk.md): offline loading of
-the float16 file, stored matches on a fixed real input, their geometry, the preset's rules."""
+"""The shipped DynamicGlue-LG models, ``dynamicglue-lg-disk`` and ``dynamicglue-xfeat``
+(docs/models/): offline loading of the weights file, stored matches on a fixed real input,
+their geometry, the preset's rules, a corrupted file refused."""
 
 from __future__ import annotations
 
@@ -14,13 +15,21 @@ from tests.conftest import rectified_stereo_share
 from dg_plugin import load_matcher, registry
 from dg_plugin.models import dynamicglue_lg as lg_module
 
-FIXTURE = Path(__file__).parent / "fixtures" / "release" / "motorcycle_disk_lg.npz"
+FIXTURES = Path(__file__).parent / "fixtures" / "release"
 MAX_SIZE_BYTES = 25 * 2**20
+# name -> (fixture, (descriptor_dim, n_layers, input_dim), dtype of the file)
+MODELS = {"dynamicglue-lg-disk": ("motorcycle_disk_lg.npz", (256, 9, 128), "float16"),
+          "dynamicglue-xfeat": ("motorcycle_xfeat.npz", (96, 6, 64), "float32")}
+
+
+@pytest.fixture(scope="module", params=sorted(MODELS))
+def name(request):
+    return request.param
 
 
 @pytest.fixture(scope="module")
-def fixed_pair():
-    data = dict(np.load(FIXTURE))
+def fixed_pair(name):
+    data = dict(np.load(FIXTURES / MODELS[name][0]))
     inputs = {f"image{s}": {
         "keypoints": torch.from_numpy(data[f"keypoints{s}"]),
         "descriptors": torch.from_numpy(data[f"descriptors{s}"].astype(np.float32)),
@@ -30,27 +39,28 @@ def fixed_pair():
 
 
 @pytest.fixture(scope="module")
-def release():
-    return load_matcher("dynamicglue-lg-disk")
+def release(name):
+    return load_matcher(name)
 
 
-def test_shipped_files_are_in_the_package_small_and_recorded():
-    folder = lg_module.shipped_folder("dynamicglue-lg-disk")
+def test_shipped_files_are_in_the_package_small_and_recorded(name):
+    folder = lg_module.shipped_folder(name)
     weights = folder / "model.safetensors"
     assert folder.parent.name == "pretrained" and folder.parent.parent.name == "dg_plugin"
     assert 0 < weights.stat().st_size <= MAX_SIZE_BYTES
     config = json.loads((folder / "config.json").read_text())
-    assert config["matcher"] == "dynamicglue_lg" and config["weights_dtype"] == "float16"
+    assert config["matcher"] == "dynamicglue_lg"
+    assert config.get("weights_dtype", "float32") == MODELS[name][2]
     assert config["revision"] and len(config["sha256"]) == 64
 
 
-def test_architecture_and_graphs_come_from_the_weights(release):
+def test_architecture_and_graphs_come_from_the_weights(release, name):
     model = release.matcher
     assert isinstance(model, lg_module.DynamicGlueLG)
-    assert (model.descriptor_dim, model.n_layers, model.input_dim) == (256, 9, 128)
-    assert model.weights == "dynamicglue-lg-disk"
+    assert (model.descriptor_dim, model.n_layers, model.input_dim) == MODELS[name][1]
+    assert model.weights == name
     assert next(model.parameters()).dtype == torch.float32  # float16 file, float32 model
-    assert "dynamicglue-lg-disk" in registry.list_matchers()
+    assert name in registry.list_matchers()
 
 
 def test_reproduces_the_stored_matches(release, fixed_pair):
@@ -70,24 +80,24 @@ def test_matches_follow_the_rectified_stereo_geometry(fixed_pair):
     assert share > 0.9, share
 
 
-def test_preset_arguments(fixed_pair):
+def test_preset_arguments(fixed_pair, name):
     data, inputs = fixed_pair
-    strict = load_matcher("dynamicglue-lg-disk", filter_threshold=0.9)
+    strict = load_matcher(name, filter_threshold=0.9)
     with torch.inference_mode():
         kept = strict(inputs)["matches0"].numpy()
     assert 0 < (kept >= 0).sum() < (data["matches0"] >= 0).sum()
     assert np.all(kept[kept >= 0] == data["matches0"][kept >= 0])
     with pytest.raises(ValueError, match="k_self"):
-        registry.get_matcher("dynamicglue-lg-disk", k_self=5)
+        registry.get_matcher(name, k_self=5)
 
 
-def test_a_flipped_byte_is_refused(tmp_path):
+def test_a_flipped_byte_is_refused(tmp_path, name):
     import shutil
 
     from dg_plugin.weights import WeightsIntegrityError
 
     folder = tmp_path / "copy"
-    shutil.copytree(lg_module.shipped_folder("dynamicglue-lg-disk"), folder)
+    shutil.copytree(lg_module.shipped_folder(name), folder)
     weights = folder / "model.safetensors"
     content = bytearray(weights.read_bytes())
     content[len(content) // 2] ^= 0x01
