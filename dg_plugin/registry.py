@@ -36,12 +36,14 @@ _PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
     # config.json when the name is resolved (dg_plugin.models.dynamicglue.release_preset).
     "dynamicglue-disk": ("dynamicglue", {"weights": "disk"}),
     "dynamicglue-lg-disk": ("dynamicglue_lg", {"weights": "dynamicglue-lg-disk"}),
+    "dynamicglue-xfeat": ("dynamicglue_lg", {"weights": "dynamicglue-xfeat"}),
 }
 # Presets whose arguments come from shipped files: name -> "module:function" of weights ->
 # (fixed arguments, overridable defaults).
 _FILE_PRESETS: dict[str, str] = {
     "dynamicglue-disk": "dg_plugin.models.dynamicglue:release_preset",
     "dynamicglue-lg-disk": "dg_plugin.models.dynamicglue_lg:release_preset",
+    "dynamicglue-xfeat": "dg_plugin.models.dynamicglue_lg:release_preset",
 }
 _DATAMODULES: dict[str, Any] = {
     "points": "datamodules.points:PointsDataModule",

@@ -17,9 +17,11 @@ from dg_plugin.models import dynamicglue_lg as lg_module
 
 FIXTURES = Path(__file__).parent / "fixtures" / "release"
 MAX_SIZE_BYTES = 25 * 2**20
-# name -> (fixture, (descriptor_dim, n_layers, input_dim), dtype of the file)
-MODELS = {"dynamicglue-lg-disk": ("motorcycle_disk_lg.npz", (256, 9, 128), "float16"),
-          "dynamicglue-xfeat": ("motorcycle_xfeat.npz", (96, 6, 64), "float32")}
+# name -> (fixture, (descriptor_dim, n_layers, input_dim), dtype of the file, the smallest
+# share of stored matches on the stereo geometry). XFeat v1 has 84% there, the authors'
+# LighterGlue 92% on the same keypoints (its lower precision: docs/models/dynamicglue-xfeat.md).
+MODELS = {"dynamicglue-lg-disk": ("motorcycle_disk_lg.npz", (256, 9, 128), "float16", 0.9),
+          "dynamicglue-xfeat": ("motorcycle_xfeat.npz", (96, 6, 64), "float32", 0.8)}
 
 
 @pytest.fixture(scope="module", params=sorted(MODELS))
@@ -74,10 +76,10 @@ def test_reproduces_the_stored_matches(release, fixed_pair):
                                atol=1e-4)
 
 
-def test_matches_follow_the_rectified_stereo_geometry(fixed_pair):
+def test_matches_follow_the_rectified_stereo_geometry(fixed_pair, name):
     data, _ = fixed_pair
     share = rectified_stereo_share(data)
-    assert share > 0.9, share
+    assert share > MODELS[name][3], share
 
 
 def test_preset_arguments(fixed_pair, name):

@@ -7,7 +7,7 @@ _target_: dg_plugin.lit_module.MatcherModule
 matcher: dynamicglue-xfeat      # zoo preset (dg_plugin.registry): dynamicglue_lg with the shipped weights
 matcher_conf:
   input_dim: ${data.descriptor_dim}  # must be the weights' 64: features=xfeat
-  filter_threshold: 0.1         # minimum assignment probability of a match: the shipped operating point, chosen on validation (model card)
+  filter_threshold: 0.12        # minimum assignment probability of a match: the shipped operating point, chosen on validation (model card)
   depth_confidence: -1          # inference early stopping; -1 disables (LighterGlue's setting)
   width_confidence: 0.95        # inference point pruning; -1 disables (LighterGlue's setting)
 optimizer:

@@ -68,7 +68,7 @@ from dg_plugin.native.sparse import csr_attention, csr_rowptr
 
 SELF_GRAPHS = ("knn_anchors", "dense")
 ANCHOR_RULES = ("score", "spread")
-SHIPPED = {"dynamicglue-lg-disk": "disk"}
+SHIPPED = {"dynamicglue-lg-disk": "disk", "dynamicglue-xfeat": "xfeat"}
 """Shipped fine-tuned weights (``weights=``, a folder below ``dg_plugin/pretrained/``) -> the
 authors' weights they started from, whose architecture they keep (docs/models/)."""
 GRAPH_FIELDS = ("self_graph", "k_self", "num_anchors", "anchors", "k_cross", "edge_features",
@@ -309,7 +309,8 @@ class DynamicGlueLG(LightGlue):
 
     Args:
         weights: ``"disk"``, ``"aliked"`` or ``"xfeat"``: start from the authors' LightGlue
-            (the default, ``"disk"``); a key of :data:`SHIPPED` (``"dynamicglue-lg-disk"``):
+            (the default, ``"disk"``); a key of :data:`SHIPPED` (``"dynamicglue-lg-disk"``,
+            ``"dynamicglue-xfeat"``):
             the shipped fine-tuned weights, checked against the sha256 of their
             ``config.json``; None: random initialisation.
         self_graph: ``"knn_anchors"`` (default) or ``"dense"``.

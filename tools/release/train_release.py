@@ -58,7 +58,7 @@ LG_FILTER_THRESHOLD = 0.2  # chosen on validation (docs/models/dynamicglue-lg-di
 # the authors' LighterGlue.
 XFEAT_STAGES = (("street_mixed", "release_xfeat_street_mixed"),)
 XFEAT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-xfeat"
-XFEAT_FILTER_THRESHOLD = 0.1  # chosen on validation (docs/models/dynamicglue-xfeat.md)
+XFEAT_FILTER_THRESHOLD = 0.12  # chosen on validation (docs/models/dynamicglue-xfeat.md)
 # recipe -> (stages, exported folder, run-folder family below logs/release/, threshold, float16)
 RECIPES = {"disk": (STAGES, DEFAULT_OUT, "disk", None, False),
            "lg": (LG_STAGES, LG_OUT, "disk", LG_FILTER_THRESHOLD, True),
