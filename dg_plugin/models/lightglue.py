@@ -441,22 +441,27 @@ class LightGlue(Matcher):
 
     def _pruned_assignment(self, layer: int, x0: Tensor, x1: Tensor, index0: Tensor,
                            index1: Tensor, n: int, m: int) -> dict[str, Any]:
-        """Head ``layer`` on the kept points ``index0`` / ``index1`` (features ``x0``, ``x1``):
-        ``log_assignment`` in the ``(n + 1, m + 1)`` layout of all points (pruned points are
-        certainly unmatched: ``-inf`` rows and columns, dustbin 0) and, when points were
-        pruned, ``kept``: ``(assignment of the kept points, index0, index1)``, from which
-        :meth:`match` takes the matches (the same ones, without a pass over all points)."""
-        kept = self.heads[layer](x0, x1)[0]
+        """Head ``layer`` on the kept points ``index0`` / ``index1`` (features ``x0``, ``x1``),
+        at inference: ``log_assignment`` in the ``(n + 1, m + 1)`` layout of all points
+        (pruned points are certainly unmatched: ``-inf`` rows and columns, dustbin 0),
+        ``matches``: the mutual matches among the kept points (the head's
+        :meth:`~dg_plugin.models.dynamicglue.AssignmentHead.match`, one fused pass over ``S``
+        on a CPU) and, when points were pruned, ``kept = (index0, index1)``, by which
+        :meth:`_matches` maps them back to all points."""
+        kept, _, _, matches = self.heads[layer].match(x0, x1, self.filter_threshold)
         if index0.numel() == n and index1.numel() == m:
-            return {"log_assignment": kept}
+            return {"log_assignment": kept, "matches": matches}
+        # rows of the kept points first, then those rows into place: two index copies
+        # instead of one 2-D advanced-index write
+        rows = kept.new_full((index0.numel(), m + 1), -math.inf)
+        rows.index_copy_(1, index1, kept[:-1, :-1])
+        rows[:, m] = kept[:-1, -1]
         assignment = kept.new_full((n + 1, m + 1), -math.inf)
-        assignment[n, m] = 0.0
         assignment[:n, m] = 0.0
-        assignment[n, :m] = 0.0
-        assignment[index0[:, None], index1[None, :]] = kept[:-1, :-1]
-        assignment[index0, m] = kept[:-1, -1]
+        assignment[n, :] = 0.0
+        assignment.index_copy_(0, index0, rows)
         assignment[n, index1] = kept[-1, :-1]
-        return {"log_assignment": assignment, "kept": (kept, index0, index1)}
+        return {"log_assignment": assignment, "matches": matches, "kept": (index0, index1)}
 
     def _match_batch_pair(self, data: dict[str, Any], b: int, pair0: slice, pair1: slice
                           ) -> dict[str, Any]:
@@ -500,13 +505,16 @@ class LightGlue(Matcher):
         return pred
 
     def _matches(self, result: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """:func:`mutual_matches` of a pair's result; after pruning, on the kept points only
-        (a pruned point is certainly unmatched), mapped back to all points."""
-        if result.get("kept") is None:
+        """``(matches0, matches1, scores0, scores1)`` of a pair's result: the head's own
+        (:meth:`_pruned_assignment`) where it gave them, mapped from the kept points to all
+        points after pruning; else :func:`mutual_matches` of the log assignment."""
+        if result.get("matches") is None:
             return mutual_matches(result["log_assignment"][:-1, :-1], self.filter_threshold)
-        kept, index0, index1 = result["kept"]
+        if result.get("kept") is None:
+            return result["matches"]
+        index0, index1 = result["kept"]
         n, m = result["log_assignment"].shape[0] - 1, result["log_assignment"].shape[1] - 1
-        local0, local1, scores0, scores1 = mutual_matches(kept[:-1, :-1], self.filter_threshold)
+        local0, local1, scores0, scores1 = result["matches"]
         matches0 = local0.new_full((n,), -1)
         matches1 = local1.new_full((m,), -1)
         matches0[index0] = torch.where(local0 >= 0, index1[local0.clamp(min=0)], -1)
