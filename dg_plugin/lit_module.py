@@ -34,6 +34,13 @@ class MatcherModule(LightningModule):
             (Hydra ``_partial_: true``); Adam with lr 1e-4 when None.
         scheduler: an optional partial LR-scheduler constructor taking the optimizer.
         scheduler_interval: ``"epoch"`` or ``"step"``, how often the scheduler steps.
+        teacher: distillation: a zoo name or exported folder (:func:`dg_plugin.load_matcher`)
+            whose assignments the matcher learns too (:func:`dg_plugin.losses.
+            distillation_loss`), on the same keypoints. It runs frozen in eval mode, is not
+            saved in checkpoints and costs its forward pass per training batch.
+        distill_weight: weight of the distillation term (with a teacher).
+        label_weight: weight of the matcher's own loss against the labels; 0 with a teacher
+            learns from the teacher alone (pairs without labels).
 
     ``validation_step`` and ``test_step`` return ``{"pred", "batch", "matcher_seconds"}`` for the
     metric callbacks; ``matcher_seconds`` is the wall-clock time of the matcher's forward pass on
@@ -44,12 +51,29 @@ class MatcherModule(LightningModule):
     def __init__(self, matcher: str, matcher_conf: dict[str, Any] | None = None,
                  optimizer: Callable[..., torch.optim.Optimizer] | None = None,
                  scheduler: Callable[..., Any] | None = None,
-                 scheduler_interval: str = "epoch") -> None:
+                 scheduler_interval: str = "epoch", teacher: str | None = None,
+                 distill_weight: float = 1.0, label_weight: float = 1.0) -> None:
         super().__init__()
         matcher_conf = dict(_plain(matcher_conf) or {})
+        for name, value in (("distill_weight", distill_weight), ("label_weight", label_weight)):
+            if not value >= 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if teacher is None and label_weight == 0:
+            raise ValueError("label_weight=0 leaves nothing to learn without a teacher")
         self.save_hyperparameters({"matcher": matcher, "matcher_conf": matcher_conf,
-                                   "scheduler_interval": scheduler_interval})
+                                   "scheduler_interval": scheduler_interval,
+                                   "teacher": teacher, "distill_weight": distill_weight,
+                                   "label_weight": label_weight})
         self.matcher = get_matcher(matcher, **matcher_conf)
+        # a plain attribute, not a submodule: not trained, not in the checkpoint's state_dict
+        teacher_module = None
+        if teacher is not None:
+            from dg_plugin.api import load_matcher
+
+            teacher_module = load_matcher(teacher)
+            for parameter in teacher_module.parameters():
+                parameter.requires_grad_(False)
+        object.__setattr__(self, "_teacher", teacher_module)
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.skipped_batches = 0
@@ -62,9 +86,27 @@ class MatcherModule(LightningModule):
     def forward(self, batch: dict[str, Any]) -> dict[str, Any]:
         return self.matcher(batch)
 
+    def _distillation(self, pred: dict[str, Any], batch: dict[str, Any]
+                      ) -> tuple[Tensor, dict[str, Tensor]]:
+        """The teacher's assignments on the batch and :func:`distillation_loss` against them."""
+        from dg_plugin.losses import distillation_loss
+
+        with torch.no_grad():
+            target = self._teacher.to(self.device).eval().matcher(batch)
+        return distillation_loss(pred["log_assignment"], target["log_assignment"])
+
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor | None:
         pred = self.matcher(batch)
-        loss, terms = self.matcher.loss(pred, batch)
+        label_weight = self.hparams.get("label_weight", 1.0)
+        if label_weight > 0:
+            loss, terms = self.matcher.loss(pred, batch)
+            loss = label_weight * loss
+        else:
+            loss, terms = 0.0, {}
+        if self._teacher is not None:
+            distill, distill_terms = self._distillation(pred, batch)
+            loss = loss + self.hparams.distill_weight * distill
+            terms = {**terms, **distill_terms}
         batch_size = int(batch["num_pairs"])
         if not torch.isfinite(loss):
             self.skipped_batches += 1

@@ -163,3 +163,52 @@ def token_confidence_loss(confidences: list[Tensor], agreements: list[Tensor]) -
     value, target = torch.cat(values), torch.cat(targets)
     # Tokens are probabilities; clamping keeps log() finite for saturated tokens.
     return torch.nn.functional.binary_cross_entropy(value.clamp(1e-6, 1 - 1e-6), target)
+
+
+def distillation_loss(student: list[Tensor], teacher: list[Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+    """:func:`nll_loss` with a teacher's soft assignment in place of the labels.
+
+    Per pair, with ``P^T = exp(teacher)`` (the teacher's assignment probabilities, its dustbins
+    ``1 - sigma^T``) and ``log P^S = student``: the match term is the ``P^T``-weighted mean of
+    ``log P^S_ij`` over the ``(N, M)`` block, each unmatchable term half the
+    ``(1 - sigma^T)``-weighted mean of the student's dustbin column / row. With a hard teacher
+    (``P^T`` in {0, 1}) this is :func:`nll_loss` of the teacher's matches as labels; a soft one
+    also passes on how sure it is. Entries the teacher puts at probability 0 (``-inf``: pruned
+    points) do not count, whatever the student gives them. The loss is the mean over pairs.
+
+    Args:
+        student: B tensors ``(N_b + 1, M_b + 1)``, the student's log assignment (with grad).
+        teacher: B tensors of the same shapes, the teacher's (no grad needed).
+
+    Raises:
+        ValueError: the lists or a pair's shapes disagree (names the pair).
+    """
+    if len(student) != len(teacher):
+        raise ValueError(f"student has {len(student)} pairs but teacher {len(teacher)}")
+    # a zero connected to the student (its -inf entries, if any, must not make it NaN)
+    zero = sum(torch.where(torch.isfinite(scores), scores, 0.0).sum() * 0.0 for scores in student)
+    match_terms, unmatchable_terms = [], []
+
+    def weighted_mean(log_student: Tensor, log_teacher: Tensor) -> Tensor:
+        weights = log_teacher.detach().exp()
+        total = weights.sum()
+        if not total > 0:
+            return zero
+        # 0 * log P^S where the teacher gives 0, even if the student gives -inf there
+        products = torch.where(weights > 0, weights * log_student, torch.zeros_like(weights))
+        return -products.sum() / total
+
+    for index, (log_s, log_t) in enumerate(zip(student, teacher)):
+        if log_s.shape != log_t.shape:
+            raise ValueError(f"pair {index}: student log assignment {tuple(log_s.shape)} but "
+                             f"teacher {tuple(log_t.shape)}")
+        match_terms.append(weighted_mean(log_s[:-1, :-1], log_t[:-1, :-1]))
+        unmatchable_terms.append((weighted_mean(log_s[:-1, -1], log_t[:-1, -1])
+                                  + weighted_mean(log_s[-1, :-1], log_t[-1, :-1])) / 2)
+    if not match_terms:
+        return zero, {"distill/total": zero.detach()}
+    match = torch.stack(match_terms).mean()
+    unmatchable = torch.stack(unmatchable_terms).mean()
+    total = match + unmatchable
+    return total, {"distill/total": total.detach(), "distill/match": match.detach(),
+                   "distill/unmatchable": unmatchable.detach()}

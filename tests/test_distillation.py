@@ -1,0 +1,61 @@
+"""Distillation: the loss against a teacher's assignment (by hand, and equal to the NLL of the
+teacher's matches for a hard teacher), and the module's teacher option."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from dg_plugin.losses import distillation_loss, nll_loss
+
+
+def log_assignment(n: int, m: int, seed: int) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    return torch.log_softmax(torch.randn((n + 1) * (m + 1), generator=generator), 0).view(
+        n + 1, m + 1).requires_grad_()
+
+
+def test_a_hard_teacher_gives_the_nll_of_its_matches():
+    student = log_assignment(3, 4, 0)
+    # the teacher matches 0 -> 2 and 2 -> 0, and calls 1 (image 0) and 1, 3 (image 1) unmatchable
+    teacher = torch.full((4, 5), -math.inf)
+    teacher[0, 2] = teacher[2, 0] = 0.0
+    teacher[1, 4] = teacher[3, 1] = teacher[3, 3] = 0.0
+    loss, terms = distillation_loss([student], [teacher])
+    expected, _ = nll_loss([student], torch.tensor([2, -1, 0]), torch.tensor([2, -1, 0, -1]),
+                           torch.tensor([0, 3]), torch.tensor([0, 4]))
+    torch.testing.assert_close(loss, expected)
+    loss.backward()
+    assert student.grad[0, 2] < 0 and student.grad[1, 0] == 0  # only the teacher's entries
+
+
+def test_soft_weights_by_hand_and_pruned_entries_ignored():
+    student = torch.zeros(2, 2)
+    student[0, 0], student[0, 1], student[1, 0] = math.log(0.5), -math.inf, math.log(0.25)
+    teacher = torch.full((2, 2), -math.inf)
+    teacher[0, 0] = math.log(0.8)
+    teacher[1, 0] = math.log(0.2)  # the teacher's dustbin of image 1's keypoint
+    loss, terms = distillation_loss([student], [teacher])
+    # match: -log 0.5; unmatchable: image 0's dustbin has no teacher weight (0), image 1's -log 0.25
+    torch.testing.assert_close(terms["distill/match"], torch.tensor(math.log(2.0)))
+    torch.testing.assert_close(terms["distill/unmatchable"], torch.tensor(math.log(4.0) / 2))
+    assert torch.isfinite(loss)  # the student's -inf where the teacher gives 0 does not count
+
+
+def test_shapes_must_agree():
+    with pytest.raises(ValueError, match="pair 0"):
+        distillation_loss([torch.zeros(3, 3)], [torch.zeros(3, 4)])
+
+
+def test_module_teacher_is_frozen_and_not_saved():
+    from dg_plugin.lit_module import MatcherModule
+
+    with pytest.raises(ValueError, match="label_weight=0"):
+        MatcherModule("dynamicglue", {"input_dim": 128}, label_weight=0.0)
+    module = MatcherModule("dynamicglue", {"input_dim": 128, "descriptor_dim": 64,
+                                           "n_layers": 2}, teacher="dynamicglue-disk")
+    assert not any(key.startswith("_teacher") for key in module.state_dict())
+    assert not any(p.requires_grad for p in module._teacher.parameters())
+    assert module.hparams.teacher == "dynamicglue-disk"
