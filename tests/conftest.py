@@ -147,3 +147,18 @@ def rectified_stereo_share(data) -> float:
     dy = np.abs(kp0[:, 1] - kp1[:, 1])
     disparity = kp0[:, 0] - kp1[:, 0]
     return float(((dy < 2.0) & (disparity > -2.0) & (disparity < 120.0)).mean())
+
+
+def stored_pair(path):
+    """``(data, inputs)`` of a stored-matches fixture (``tools/fixtures/make_release_fixture.py``):
+    the arrays, and the pair in the API's layout (fp16 descriptors cast to fp32, t0 = t1)."""
+    import numpy as np
+    import torch
+
+    data = dict(np.load(path))
+    inputs = {f"image{s}": {
+        "keypoints": torch.from_numpy(data[f"keypoints{s}"]),
+        "descriptors": torch.from_numpy(data[f"descriptors{s}"].astype(np.float32)),
+        "image_size": torch.from_numpy(data[f"image_size{s}"]), "timestamp": 0.0}
+        for s in "01"}
+    return data, inputs

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import rectified_stereo_share
+from tests.conftest import rectified_stereo_share, stored_pair
 from dg_plugin import load_matcher, registry
 from dg_plugin.models import dynamicglue_lg as lg_module
 
@@ -31,13 +31,7 @@ def name(request):
 
 @pytest.fixture(scope="module")
 def fixed_pair(name):
-    data = dict(np.load(FIXTURES / MODELS[name][0]))
-    inputs = {f"image{s}": {
-        "keypoints": torch.from_numpy(data[f"keypoints{s}"]),
-        "descriptors": torch.from_numpy(data[f"descriptors{s}"].astype(np.float32)),
-        "image_size": torch.from_numpy(data[f"image_size{s}"]), "timestamp": 0.0}
-        for s in "01"}
-    return data, inputs
+    return stored_pair(FIXTURES / MODELS[name][0])
 
 
 @pytest.fixture(scope="module")

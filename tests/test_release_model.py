@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import rectified_stereo_share
+from tests.conftest import rectified_stereo_share, stored_pair
 from dg_plugin import load_matcher, registry
 from dg_plugin.models import dynamicglue as dg_module
 
@@ -19,13 +19,7 @@ MAX_SIZE_BYTES = 25 * 2**20
 
 @pytest.fixture(scope="module")
 def fixed_pair():
-    data = dict(np.load(FIXTURE))
-    inputs = {f"image{s}": {
-        "keypoints": torch.from_numpy(data[f"keypoints{s}"]),
-        "descriptors": torch.from_numpy(data[f"descriptors{s}"].astype(np.float32)),
-        "image_size": torch.from_numpy(data[f"image_size{s}"]), "timestamp": 0.0}
-        for s in "01"}
-    return data, inputs
+    return stored_pair(FIXTURE)
 
 
 @pytest.fixture(scope="module")
