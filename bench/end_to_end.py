@@ -51,7 +51,8 @@ PIPELINES = (("sift", "mnn"), ("sift", "dynamicglue_cpu"), ("xfeat", "lighterglu
 # zoo name -> the kornia weights of the same model (bench_matchers.pretrained_kornia_lightglue)
 REFERENCES = {"lightglue-disk": ("disk", "disk", "adaptive"),
               "lighterglue-xfeat": ("xfeat", "xfeat", "authors")}
-DYNAMICGLUE_CPU = dict(input_dim=128, descriptor_dim=128, n_layers=5)  # conf/model/dynamicglue_cpu.yaml
+# the architecture of conf/model/dynamicglue_cpu.yaml (make train)
+DYNAMICGLUE_CPU = dict(input_dim=128, descriptor_dim=128, n_layers=5)
 TARGET = ("xfeat", "dynamicglue-xfeat")
 PEERS = (("xfeat", "lighterglue-xfeat"), ("disk", "lightglue-disk"))
 
@@ -254,8 +255,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         photos, args.sizes, args.repeats, args.resize,
         [name for name in REFERENCES if any(name == m for _, m in pipelines)])
     table = markdown(rows, references)
-    header = (f"images: {image_set} ({', '.join(p['names'][0] + ' -> ' + p['names'][1] for p in photos.values())}); "
-              f"longer side {args.resize} px; {args.threads} torch threads; median of "
+    pairs = ", ".join(f"{p['names'][0]} -> {p['names'][1]}" for p in photos.values())
+    header = (f"images: {image_set} ({pairs}); longer side {args.resize} px; {args.threads} torch threads; median of "
               f"{args.repeats}; {time.time() - started:.0f} s")
     print(header)
     print(table)

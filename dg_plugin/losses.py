@@ -165,7 +165,8 @@ def token_confidence_loss(confidences: list[Tensor], agreements: list[Tensor]) -
     return torch.nn.functional.binary_cross_entropy(value.clamp(1e-6, 1 - 1e-6), target)
 
 
-def distillation_loss(student: list[Tensor], teacher: list[Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+def distillation_loss(student: list[Tensor], teacher: list[Tensor]
+                      ) -> tuple[Tensor, dict[str, Tensor]]:
     """:func:`nll_loss` with a teacher's soft assignment in place of the labels.
 
     Per pair, with ``P^T = exp(teacher)`` (the teacher's assignment probabilities, its dustbins

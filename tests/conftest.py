@@ -162,3 +162,19 @@ def stored_pair(path):
         "image_size": torch.from_numpy(data[f"image_size{s}"]), "timestamp": 0.0}
         for s in "01"}
     return data, inputs
+
+
+def assert_reproduces_stored_matches(matcher, stored) -> None:
+    """``matcher`` gives the stored matches of :func:`stored_pair` ``stored`` (more than 50),
+    with their scores to 1e-4."""
+    import numpy as np
+    import torch
+
+    data, inputs = stored
+    with torch.inference_mode():
+        out = matcher(inputs)
+    matches0 = out["matches0"].numpy()
+    assert (matches0 >= 0).sum() > 50
+    np.testing.assert_array_equal(matches0, data["matches0"])
+    np.testing.assert_allclose(out["matching_scores0"].numpy(), data["matching_scores0"],
+                               atol=1e-4)

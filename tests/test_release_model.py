@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import rectified_stereo_share, stored_pair
+from tests.conftest import (assert_reproduces_stored_matches, rectified_stereo_share,
+                            stored_pair)
 from dg_plugin import load_matcher, registry
 from dg_plugin.models import dynamicglue as dg_module
 
@@ -43,14 +44,7 @@ def test_release_architecture_comes_from_the_weights(release):
 
 
 def test_release_reproduces_the_stored_matches(release, fixed_pair):
-    data, inputs = fixed_pair
-    with torch.inference_mode():
-        out = release(inputs)
-    matches0 = out["matches0"].numpy()
-    assert (matches0 >= 0).sum() > 50
-    np.testing.assert_array_equal(matches0, data["matches0"])
-    np.testing.assert_allclose(out["matching_scores0"].numpy(), data["matching_scores0"],
-                               atol=1e-4)
+    assert_reproduces_stored_matches(release, fixed_pair)
 
 
 def test_release_matches_follow_the_rectified_stereo_geometry(fixed_pair):
