@@ -256,8 +256,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         [name for name in REFERENCES if any(name == m for _, m in pipelines)])
     table = markdown(rows, references)
     pairs = ", ".join(f"{p['names'][0]} -> {p['names'][1]}" for p in photos.values())
-    header = (f"images: {image_set} ({pairs}); longer side {args.resize} px; {args.threads} torch threads; median of "
-              f"{args.repeats}; {time.time() - started:.0f} s")
+    header = (f"images: {image_set} ({pairs}); longer side {args.resize} px; "
+              f"{args.threads} torch threads; median of {args.repeats}; "
+              f"{time.time() - started:.0f} s")
     print(header)
     print(table)
     if args.out:
