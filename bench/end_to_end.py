@@ -101,6 +101,14 @@ def extract_pair(images: Sequence[np.ndarray], timestamps: Sequence[float], feat
             for side, image, t in zip("01", images, timestamps)}
 
 
+def same_matches(ours: torch.Tensor, theirs: torch.Tensor) -> tuple[int, int]:
+    """``(same, either)``: keypoints of image 0 that both implementations match to the same
+    keypoint, and those that either matches (``matches0`` layout, -1 unmatched)."""
+    ours, theirs = torch.as_tensor(ours).cpu(), torch.as_tensor(theirs).cpu()
+    matched = (ours > -1) | (theirs > -1)
+    return int(((ours == theirs) & matched).sum()), int(matched.sum())
+
+
 def num_matches(out: dict[str, Any]) -> int:
     return int((torch.as_tensor(out["matches0"]) > -1).sum())
 
@@ -160,15 +168,13 @@ def reference_rows(photos: dict[str, dict[str, Any]], sizes: Sequence[int], repe
                     if round_:
                         zoo_ms.append(ms_zoo)
                         kornia_ms.append(ms_kornia)
-                ours, theirs = out_zoo["matches0"].cpu(), out_kornia["matches0"].cpu()
-                matched = (ours > -1) | (theirs > -1)
-                same = int(((ours == theirs) & matched).sum())
+                same, either = same_matches(out_zoo["matches0"], out_kornia["matches0"])
                 rows.append({"pair": pair_name, "size": size, "matcher": name,
                              "zoo_ms": statistics.median(zoo_ms),
                              "kornia_ms": statistics.median(kornia_ms),
                              "zoo_matches": num_matches(out_zoo),
                              "kornia_matches": num_matches(out_kornia),
-                             "same_matches": same, "either_matches": int(matched.sum())})
+                             "same_matches": same, "either_matches": either})
     return rows
 
 
