@@ -16,7 +16,7 @@ def attention(query: Tensor, key: Tensor, value: Tensor) -> Tensor:
 
     Called as a batch of one: PyTorch's fused (flash) CPU kernel takes only 4-D inputs, and a
     3-D call falls back to the reference path that materialises the ``N x M`` weights, which is
-    4x slower at 2048 keypoints (``bench/bench_timing.py``: the zoo's LightGlue beside kornia's).
+    4x slower at 2048 keypoints (``bench/end_to_end.py``: the zoo's LightGlue beside kornia's).
     """
     return F.scaled_dot_product_attention(query[None], key[None], value[None])[0]
 
