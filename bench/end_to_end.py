@@ -222,8 +222,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--pairs", nargs="+", default=["easy", "viewpoint"],
                         choices=["easy", "viewpoint"])
     parser.add_argument("--pipelines", nargs="+", default=None,
-                        help="features+matcher entries, e.g. xfeat+lighterglue-xfeat "
-                             "(default: all of PIPELINES)")
+                        help="features+matcher entries, e.g. xfeat+lighterglue-xfeat; the "
+                             "matcher a zoo name or a checkpoint / exported folder (default: "
+                             "all of PIPELINES)")
     parser.add_argument("--no-reference", action="store_true",
                         help="skip the zoo-beside-kornia table")
     parser.add_argument("--sift-matcher", default=None,
@@ -246,7 +247,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
                 parser.error(f"--pipelines: {entry!r} is not features+matcher")
             pipelines.append((features, matcher))
     known = set(list_matchers()) | {"dynamicglue_cpu"}
-    missing = [p for p in pipelines if p[1] not in known]
+    # a matcher is a zoo name or a checkpoint / exported folder (dg_plugin.load_matcher)
+    missing = [p for p in pipelines if p[1] not in known and not Path(p[1]).exists()]
     for features, matcher in missing:
         print(f"end_to_end.py: the zoo has no {matcher}; {features} + {matcher} skipped",
               flush=True)
