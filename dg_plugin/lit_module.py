@@ -97,7 +97,7 @@ class MatcherModule(LightningModule):
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor | None:
         pred = self.matcher(batch)
-        label_weight = self.hparams.get("label_weight", 1.0)
+        label_weight = self.hparams.label_weight
         if label_weight > 0:
             loss, terms = self.matcher.loss(pred, batch)
             loss = label_weight * loss

@@ -267,7 +267,7 @@ def test_zoo_name_and_checkpoint_build_without_the_authors_file():
 
 @pytest.mark.parametrize("weights", ["disk", "xfeat"])
 @torch.no_grad()
-def test_native_kernel_computes_the_reference(real_pair, weights):
+def test_native_kernel_computes_the_reference(real_pair, weights, monkeypatch):
     from dg_plugin import native
     from dg_plugin.native.sparse import csr_attention
 
@@ -288,7 +288,19 @@ def test_native_kernel_computes_the_reference(real_pair, weights):
                      1.0) is None:
         pytest.skip("no C compiler: the native kernels are not built here")
     assert model._native()
+    import dg_plugin.models.dynamicglue_lg as lg
+
+    ran = []
+
+    def spy(*args, **kwargs):  # counts the kernel calls that returned a result
+        out = csr_attention(*args, **kwargs)
+        ran.append(out is not None)
+        return out
+    monkeypatch.setattr(lg, "csr_attention", spy)
     out = model(pair)
+    monkeypatch.undo()
+    # every self block (both images) and both cross directions of every layer ran in C
+    assert len(ran) == 4 * model.n_layers and all(ran)
     with native.disabled():
         reference = model(pair)
     # float32 rounding through the layers (the kernel sums in another order): relative 1e-5

@@ -53,6 +53,7 @@ import torch
 from torch import Tensor, nn
 from torch_geometric.utils import softmax as grouped_softmax
 
+from dg_plugin import native
 from dg_plugin.batching import ensure_batched
 from dg_plugin.geometry import (cross_edge_features, normalize_keypoints, symmetric_epipolar_distance,
                                 weighted_fundamental)
@@ -64,7 +65,7 @@ from dg_plugin.models.dynamicglue import EDGE_DIM, scale_edge_features
 from dg_plugin.models.lightglue import (ARCHITECTURE_FIELDS, CrossBlock, LightGlue, SelfBlock,
                                         normalize_keypoints_lightglue, pretrained_config,
                                         rotate)
-from dg_plugin.native.sparse import csr_attention, csr_rowptr
+from dg_plugin.native.sparse import csr_attention, csr_rowptr, rowptr_from_counts
 
 SELF_GRAPHS = ("knn_anchors", "dense")
 ANCHOR_RULES = ("score", "spread")
@@ -183,8 +184,7 @@ def self_csr(neighbours: Tensor, anchors: Tensor, duplicates: Tensor) -> tuple[T
     table = torch.cat([neighbours, anchors.expand(n, -1)], 1)
     keep = torch.cat([~duplicates, duplicates.new_ones(n, anchors.numel())], 1)
     keep[anchors] = False
-    counts = keep.sum(1)
-    return torch.cat([counts.new_zeros(1), counts.cumsum(0)]), table[keep]
+    return rowptr_from_counts(keep.sum(1)), table[keep]
 
 
 def sparse_self_block(block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tensor],
@@ -468,10 +468,12 @@ class DynamicGlueLG(LightGlue):
 
     def _native(self) -> bool:
         """Whether the C kernels may run the attention: inference (no autograd) on a CPU in
-        float32 (:mod:`dg_plugin.native.sparse`; elsewhere the PyTorch reference runs)."""
+        float32, with the kernel built (:mod:`dg_plugin.native.sparse`; elsewhere, or with
+        ``DG_NATIVE=0``, the PyTorch reference runs and no CSR graph is built)."""
         weight = self.layers[0].cross_block.value.weight
         return (not self.training and not torch.is_grad_enabled()
-                and weight.device.type == "cpu" and weight.dtype == torch.float32)
+                and weight.device.type == "cpu" and weight.dtype == torch.float32
+                and native.library("sparse") is not None)
 
     def _self(self, block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tensor],
               graph: tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor] | None] | None

@@ -20,10 +20,14 @@ from torch import Tensor
 from dg_plugin import native
 
 
+def rowptr_from_counts(counts: Tensor) -> Tensor:
+    """``(N + 1,)`` offsets of rows holding ``counts (N,)`` edges each."""
+    return torch.cat([counts.new_zeros(1), counts.cumsum(0)])
+
+
 def csr_rowptr(targets: Tensor, num_targets: int) -> Tensor:
     """``(num_targets + 1,)`` int64 offsets of edges grouped by ``targets`` (sorted)."""
-    counts = torch.bincount(targets, minlength=num_targets)
-    return torch.cat([counts.new_zeros(1), counts.cumsum(0)])
+    return rowptr_from_counts(torch.bincount(targets, minlength=num_targets))
 
 
 def csr_attention(query: Tensor, key: Tensor, value: Tensor, rowptr: Tensor, cols: Tensor,
