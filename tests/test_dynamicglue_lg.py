@@ -331,3 +331,28 @@ def test_native_csr_attention_by_hand():
     torch.testing.assert_close(out[0, 0], torch.tensor([10 * a + a, 10 * (1 - a) - a]))
     torch.testing.assert_close(out[1, 0], torch.tensor([0.0 + 2.0, 10.0 - 2.0]))
     assert out[2].abs().max() == 0
+    again, lse = csr_attention(query, key, value, rowptr, cols, 1.0, features,
+                               torch.tensor([[0.5]]), torch.tensor([[1.0], [-1.0]]),
+                               return_lse=True)
+    assert torch.equal(again, out)
+    # log-sum-exp of the logits: log(e^1.5 + e^0); target 1: 2 + 0.5 * 2; no edges: -inf
+    torch.testing.assert_close(lse[:2, 0], torch.tensor([math.log(math.exp(1.5) + 1.0), 3.0]))
+    assert lse[2, 0] == -math.inf
+
+
+def test_merged_softmaxes_are_the_joint_softmax():
+    from dg_plugin.native.sparse import merge_softmax
+
+    generator = torch.Generator().manual_seed(0)
+    logits = 4 * torch.randn(5, 2, 7, generator=generator)  # (targets, heads, sources)
+    values = torch.randn(7, 3, generator=generator)
+    joint = torch.softmax(logits, -1) @ values  # (5, 2, 3)
+    parts = []
+    for columns in (slice(0, 3), slice(3, 7)):
+        part = logits[..., columns]
+        parts += [torch.softmax(part, -1) @ values[columns], torch.logsumexp(part, -1)]
+    torch.testing.assert_close(merge_softmax(*parts), joint)
+    # a target with no sources in the first set (-inf, output 0) gets the second set's output
+    parts[0][0], parts[1][0] = 0.0, -math.inf
+    expected = torch.softmax(logits[0, :, 3:], -1) @ values[3:]
+    torch.testing.assert_close(merge_softmax(*parts)[0], expected)

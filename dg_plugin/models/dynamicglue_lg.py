@@ -65,7 +65,7 @@ from dg_plugin.models.dynamicglue import EDGE_DIM, scale_edge_features
 from dg_plugin.models.lightglue import (ARCHITECTURE_FIELDS, CrossBlock, LightGlue, SelfBlock,
                                         normalize_keypoints_lightglue, pretrained_config,
                                         rotate)
-from dg_plugin.native.sparse import csr_attention, csr_rowptr, rowptr_from_counts
+from dg_plugin.native.sparse import csr_attention, csr_rowptr, merge_softmax, rowptr_from_counts
 
 SELF_GRAPHS = ("knn_anchors", "dense")
 ANCHOR_RULES = ("score", "spread")
@@ -177,14 +177,13 @@ def anchor_neighbours(neighbours: Tensor, anchors: Tensor, num_nodes: int) -> Te
 
 
 def self_csr(neighbours: Tensor, anchors: Tensor, duplicates: Tensor) -> tuple[Tensor, Tensor]:
-    """The self graph of :func:`sparse_self_block` as CSR ``(rowptr (N + 1,), cols (E,))``:
-    each keypoint's neighbours (an anchor among them once, as an anchor) then the anchors; the
-    anchors' own rows are empty (their attention is dense)."""
-    n, k = neighbours.shape
-    table = torch.cat([neighbours, anchors.expand(n, -1)], 1)
-    keep = torch.cat([~duplicates, duplicates.new_ones(n, anchors.numel())], 1)
+    """The neighbour part of :func:`sparse_self_block`'s graph as CSR ``(rowptr (N + 1,), cols
+    (E,))``: each keypoint's neighbours that are not anchors (the anchors are one dense block,
+    merged with this one by their log-sum-exp); the anchors' own rows are empty (their
+    attention is dense)."""
+    keep = ~duplicates
     keep[anchors] = False
-    return rowptr_from_counts(keep.sum(1)), table[keep]
+    return rowptr_from_counts(keep.sum(1)), neighbours[keep]
 
 
 def sparse_self_block(block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tensor],
@@ -205,10 +204,23 @@ def sparse_self_block(block: SelfBlock, x: Tensor, rotation: tuple[Tensor, Tenso
     value = _rows(block.value, x, heads)
     scale = query.shape[-1] ** -0.5
     if csr is not None:
-        context = csr_attention(query, key, value, *csr, scale)
-        if context is not None:
+        result = csr_attention(query, key, value, *csr, scale, return_lse=True)
+        if result is not None:
+            context, lse = result  # over the neighbours that are not anchors
             if anchors.numel():
+                # every keypoint to the anchors: one dense block (fused attention, where the
+                # kernel would gather the same A rows for every keypoint), merged with the
+                # neighbours' softmax through both log-sum-exps. The anchors' log-sum-exp is
+                # max - log(largest probability) (>= 1 / A, so exact in float32): cheaper than
+                # a logsumexp, whose exponentials underflow into slow subnormal floats
                 query_h, key_h, value_h = (t.transpose(0, 1) for t in (query, key, value))
+                key_a, value_a = key_h[:, anchors], value_h[:, anchors]  # (H, A, C)
+                logits_a = (query_h * scale) @ key_a.transpose(-1, -2)  # (H, N, A)
+                lse_a = (logits_a.amax(-1)
+                         - torch.log(torch.softmax(logits_a, -1).amax(-1)))  # (H, N)
+                context_a = attention(query_h, key_a, value_a)  # (H, N, C)
+                context = merge_softmax(context, lse, context_a.transpose(0, 1),
+                                        lse_a.transpose(0, 1))
                 dense = attention(query_h[:, anchors], key_h, value_h)  # (H, A, C)
                 context[anchors] = dense.transpose(0, 1)
             message = block.merge(context.flatten(-2))

@@ -10,6 +10,8 @@
  * q: (n, W) rows of the targets; k, v: (m, W) rows of the sources (the rotary encoding, where
  * there is one, already applied to q and k); cols: (E,) int64 source of each edge, edges grouped
  * by target; edge_attr: (E, F) or NULL; out: (n, W). A target without edges gets 0.
+ * lse: (n, H) or NULL: log sum_e exp(logit_eh) per target and head (-inf without edges), so
+ * that the caller can merge this softmax with one over other sources (a dense block).
  * The softmax is computed online (running maximum, rescaled sums), so each edge's k and v rows
  * are read once and nothing of size (E, W) is ever written: the gathers, products and the
  * scatter of the PyTorch reference (dynamicglue_lg.py) are one pass here. */
@@ -26,9 +28,9 @@
 
 static int csr_rows(const float *q, const float *k, const float *v, const int64_t *rowptr,
                     const int64_t *cols, const float *edge_attr, const float *logit_weight,
-                    const float *value_weight, float *out, int64_t m, int64_t heads,
-                    int64_t channels, int64_t edge_dim, float scale, int64_t begin,
-                    int64_t end) {
+                    const float *value_weight, float *out, float *lse, int64_t m,
+                    int64_t heads, int64_t channels, int64_t edge_dim, float scale,
+                    int64_t begin, int64_t end) {
     const int64_t width = heads * channels;
     float acc[MAX_HEADS * MAX_CHANNELS];
     float attr_acc[MAX_HEADS][MAX_EDGE];
@@ -38,6 +40,8 @@ static int csr_rows(const float *q, const float *k, const float *v, const int64_
         const int64_t first = rowptr[i], last = rowptr[i + 1];
         if (last <= first) {
             memset(target, 0, (size_t)width * sizeof(float));
+            if (lse)
+                for (int64_t h = 0; h < heads; ++h) lse[i * heads + h] = -INFINITY;
             continue;
         }
         for (int64_t h = 0; h < heads; ++h) {
@@ -87,6 +91,7 @@ static int csr_rows(const float *q, const float *k, const float *v, const int64_
         for (int64_t h = 0; h < heads; ++h) {
             if (!(total[h] > 0.0f) || !isfinite(maximum[h])) return 3;  /* NaN / inf logits */
             const float inverse = 1.0f / total[h];
+            if (lse) lse[i * heads + h] = maximum[h] + logf(total[h]);
             float *th = target + h * channels;
             const float *ah = acc + h * channels;
             for (int64_t c = 0; c < channels; ++c) {
@@ -107,7 +112,7 @@ static int csr_rows(const float *q, const float *k, const float *v, const int64_
  * 3 for a row whose logits are not finite (the caller then runs the PyTorch reference). */
 int dg_csr_attention(const float *q, const float *k, const float *v, const int64_t *rowptr,
                      const int64_t *cols, const float *edge_attr, const float *logit_weight,
-                     const float *value_weight, float *out, int64_t n, int64_t m,
+                     const float *value_weight, float *out, float *lse, int64_t n, int64_t m,
                      int64_t heads, int64_t channels, int64_t edge_dim, float scale,
                      int64_t max_threads) {
     if (heads < 1 || heads > MAX_HEADS || channels < 1 || channels > MAX_CHANNELS
@@ -119,8 +124,8 @@ int dg_csr_attention(const float *q, const float *k, const float *v, const int64
     {
         int64_t begin, end;
         dg_thread_rows(n, &begin, &end);
-        status |= csr_rows(q, k, v, rowptr, cols, edge_attr, logit_weight, value_weight, out, m,
-                           heads, channels, edge_dim, scale, begin, end);
+        status |= csr_rows(q, k, v, rowptr, cols, edge_attr, logit_weight, value_weight, out,
+                           lse, m, heads, channels, edge_dim, scale, begin, end);
     }
     return status;
 }

@@ -32,8 +32,8 @@ def csr_rowptr(targets: Tensor, num_targets: int) -> Tensor:
 
 def csr_attention(query: Tensor, key: Tensor, value: Tensor, rowptr: Tensor, cols: Tensor,
                   scale: float, edge_attr: Tensor | None = None,
-                  logit_weight: Tensor | None = None, value_weight: Tensor | None = None
-                  ) -> Tensor | None:
+                  logit_weight: Tensor | None = None, value_weight: Tensor | None = None,
+                  return_lse: bool = False) -> Tensor | tuple[Tensor, Tensor] | None:
     """Per target ``i`` and head ``h``: ``softmax_e(scale q_ih . k_{cols[e]}h + w_h . a_e)``
     over its edges ``e in [rowptr[i], rowptr[i + 1])``, applied to ``v_{cols[e]}h + U_h a_e``
     (module docstring); a target without edges gets 0.
@@ -44,9 +44,12 @@ def csr_attention(query: Tensor, key: Tensor, value: Tensor, rowptr: Tensor, col
         scale: the factor of the dot products (``C ** -0.5``).
         edge_attr: ``(E, F)`` edge features or None; ``logit_weight``: ``(H, F)``;
             ``value_weight``: ``(H * C, F)`` (the weights of bias-free ``nn.Linear`` layers).
+        return_lse: also return ``(N, H)``: the log of each softmax's denominator,
+            ``log sum_e exp(logit_eh)`` (``-inf`` for a target without edges), with which the
+            result can be merged with a softmax over other sources (:func:`merge_softmax`).
 
     Returns:
-        ``(N, H, C)``, or None when the kernel cannot take these inputs (disabled or not built,
+        ``(N, H, C)`` (with ``return_lse``: and the ``(N, H)`` log-sum-exp), or None when the kernel cannot take these inputs (disabled or not built,
         not CPU float32 / contiguous, recording autograd, sizes beyond its limits, or logits
         that are not finite), so that the caller runs the PyTorch reference.
     """
@@ -68,10 +71,22 @@ def csr_attention(query: Tensor, key: Tensor, value: Tensor, rowptr: Tensor, col
                     and value_weight.shape != (heads * channels, edge_dim))):
             return None
     out = query.new_empty(n, heads, channels)
+    lse = query.new_empty(n, heads) if return_lse else None
     status = library.dg_csr_attention(
         *(native.pointer(t) for t in (query, key, value, rowptr, cols, edge_attr,
-                                      logit_weight, value_weight, out)),
+                                      logit_weight, value_weight, out, lse)),
         ctypes.c_int64(n), ctypes.c_int64(key.shape[0]), ctypes.c_int64(heads),
         ctypes.c_int64(channels), ctypes.c_int64(edge_dim), ctypes.c_float(scale),
         native.threads())
-    return None if status else out
+    if status:
+        return None
+    return (out, lse) if return_lse else out
+
+
+def merge_softmax(context_a: Tensor, lse_a: Tensor, context_b: Tensor, lse_b: Tensor) -> Tensor:
+    """The attention output over the union of two disjoint source sets from each set's own
+    normalised output ``context (N, H, C)`` and log-sum-exp ``lse (N, H)``: the two are
+    weighted by their share of the joint denominator, ``exp(lse - logaddexp(lse_a, lse_b))``.
+    ``lse_b`` must be finite (``lse_a`` may be ``-inf``: no sources in ``a``)."""
+    weight_a = torch.sigmoid(lse_a - lse_b).unsqueeze(-1)  # exp(lse_a) / (exp(lse_a) + exp(lse_b))
+    return context_b + weight_a * (context_a - context_b)
