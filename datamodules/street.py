@@ -445,13 +445,17 @@ class StreetDataModule(PairDataModule):
 
     def raw_sequences(self, split: str, num_frames: int = 80,
                       grades: Sequence[str] = ("low", "medium", "high"),
-                      seed: int | None = None) -> list[tuple[str, CachedSequence]]:
+                      seed: int | None = None, per_grade: int = 1
+                      ) -> list[tuple[str, CachedSequence]]:
         """``[(name, sequence)]`` for visual odometry (``vo.py``); rendered once, never labelled.
 
         ``"test"``: the VO sequences graded by dynamic-object density
-        (:func:`dg_plugin.sim.presets.vo_scene`: one per grade, ``num_frames`` long, at this
-        datamodule's image size and fps, base seed ``seed`` or the datamodule's), cached under
-        ``street/vo_sequences/``. ``"train"`` / ``"val"``: this datamodule's own sequences.
+        (:func:`dg_plugin.sim.presets.vo_scene`: ``per_grade`` scenes per grade, ``num_frames``
+        long, at this datamodule's image size and fps, base seed ``seed`` or the datamodule's),
+        cached under ``street/vo_sequences/``, named ``street_<grade>`` and, for the further
+        copies of a grade, ``street_<grade>@2``, ``street_<grade>@3``, ...
+        (:func:`dg_plugin.vo.run.sequence_group` maps them back to their grade).
+        ``"train"`` / ``"val"``: this datamodule's own sequences.
         """
         from dg_plugin.sim.presets import vo_scene
 
@@ -465,15 +469,21 @@ class StreetDataModule(PairDataModule):
                     save_sequence(render_sequence(self.street_config(split, index)), folder)
                 out.append((name, CachedSequence(folder, name)))
             return out
+        if int(per_grade) < 1:
+            raise ValueError(f"per_grade must be >= 1, got {per_grade}")
         base = int(self.hparams.seed if seed is None else seed)
         for grade in grades:
-            config, cars = vo_scene(grade, seed=base, num_frames=num_frames,
-                                    fps=float(self.hparams.fps),
-                                    image_size=tuple(int(v) for v in self.hparams.image_size))
-            key = config_key([dataclasses.asdict(config), [dataclasses.asdict(c) for c in cars]])
-            folder = self.cache_root / "vo_sequences" / f"{grade}_seed{config.seed:06d}_{key}"
-            if not (folder / "calib.json").is_file():  # calib.json is written last
-                log.info("Rendering VO sequence %s into %s", grade, folder)
-                save_sequence(render_sequence(config, cars), folder)
-            out.append((f"street_{grade}", CachedSequence(folder, f"street_{grade}")))
+            for copy in range(int(per_grade)):
+                config, cars = vo_scene(grade, seed=base, num_frames=num_frames,
+                                        fps=float(self.hparams.fps), copy=copy,
+                                        image_size=tuple(int(v) for v in self.hparams.image_size))
+                key = config_key([dataclasses.asdict(config),
+                                  [dataclasses.asdict(c) for c in cars]])
+                folder = (self.cache_root / "vo_sequences"
+                          / f"{grade}_seed{config.seed:06d}_{key}")
+                if not (folder / "calib.json").is_file():  # calib.json is written last
+                    log.info("Rendering VO sequence %s into %s", grade, folder)
+                    save_sequence(render_sequence(config, cars), folder)
+                name = f"street_{grade}" + (f"@{copy + 1}" if copy else "")
+                out.append((name, CachedSequence(folder, name)))
         return out

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 BASE = "lightglue_pretrained"
@@ -77,3 +79,20 @@ def test_xfeat_gates_compare_lighterglue_on_every_vo_sequence(load_tool):
     disk = {row["gate"] for row in gates.gate_rows(
         street, photos, vo, "cand", baseline=gates.BASELINES["xfeat"])}
     assert "VO ATE street_low (m)" not in disk
+
+
+def test_vo_gates_read_each_grades_mean_over_its_scenes(load_tool, tmp_path):
+    gates = load_tool("release_gates")
+
+    def sequence(ate):
+        return {"ate_4dof": {"rmse": ate}, "ate_se3": {"rmse": ate}, "tracking_losses": 0}
+    for model, ates in (("cand", {"street_low": 0.3, "street_low@2": 0.5, "street_high": 0.9}),
+                        ("mnn", {"street_low": 0.4, "street_low@2": 0.2, "street_high": None})):
+        (tmp_path / model).mkdir()
+        (tmp_path / model / "vo_metrics.json").write_text(json.dumps(
+            {"model": model, "sequences": {name: sequence(ate) for name, ate in ates.items()}}))
+    with pytest.raises(ValueError, match="model=mnn has no ATE on street_high"):
+        gates.read_vo(tmp_path)
+    (tmp_path / "mnn" / "vo_metrics.json").unlink()
+    assert gates.read_vo(tmp_path) == {"cand": {"street_low": pytest.approx(0.4),
+                                                "street_high": 0.9}}

@@ -194,3 +194,39 @@ def test_uncached_features_give_the_same_trajectories_and_report_fps(mnn_run, tm
         assert metrics["ate_4dof"]["rmse"] == pytest.approx(cached["ate_4dof"]["rmse"], abs=1e-9)
         assert metrics["fps"] == pytest.approx(metrics["num_frames"] / metrics["seconds"])
     assert not any((tmp_path / "cache" / "vo" / "features").rglob("*.npz"))  # nothing cached
+
+
+def test_more_scenes_per_grade_are_new_streets_grouped_by_grade(tmp_path):
+    """per_grade=2: a second scene per grade from another seed (the first one unchanged), and
+    the summary and the comparison table average each grade over its scenes."""
+    from dg_plugin.vo.run import group_means, vo, write_comparison
+
+    options = ["data.image_size=[480,240]", "depth.name=gt"]
+    cfg = compose_vo(["model=mnn", "sequence_options={num_frames: 3, per_grade: 2}"] + options,
+                     tmp_path)
+    import hydra
+
+    module = hydra.utils.instantiate(cfg.data, _convert_="all")
+    both = dict(module.raw_sequences("test", num_frames=3, per_grade=2))
+    assert list(both) == ["street_low", "street_low@2", "street_medium", "street_medium@2",
+                          "street_high", "street_high@2"]
+    # the first scene of a grade is the one per_grade=1 renders (the same cached folder)
+    single = dict(module.raw_sequences("test", num_frames=3))
+    assert single["street_high"].folder == both["street_high"].folder
+    first = single["street_high"].frame(0).image_left
+    assert not np.array_equal(both["street_high@2"].frame(0).image_left, first)
+    with pytest.raises(ValueError, match="per_grade must be >= 1"):
+        module.raw_sequences("test", per_grade=0)
+    report = vo(cfg)
+    groups = report["summary"]["groups"]
+    assert list(groups) == ["street_low", "street_medium", "street_high"]
+    for grade, values in groups.items():
+        ates = [report["sequences"][name]["ate_4dof"]["rmse"] for name in (grade, f"{grade}@2")]
+        assert values["sequences"] == 2
+        assert values["ate_4dof_rmse_mean"] == pytest.approx(sum(ates) / 2)
+    assert group_means({"a": report["sequences"]["street_low"]})["a"]["sequences"] == 1
+    (tmp_path / "sweep" / "0_mnn").mkdir(parents=True)
+    (tmp_path / "sweep" / "0_mnn" / "vo_metrics.json").write_text(json.dumps(report))
+    table = write_comparison(tmp_path / "sweep").read_text()
+    mean = groups["street_high"]["ate_4dof_rmse_mean"]
+    assert f"| street_high | 2 | mnn | {mean:.3f} |" in table

@@ -41,17 +41,21 @@ _HIGH_SCRIPTED = (ScriptedCar("oncoming", pass_fraction=0.35, speed=10.0),
 # Scene seeds of a grade are seed + offset, disjoint from the datamodule's training, val and
 # test seeds (offsets 0, 100000, 200000 plus fewer than 100000 sequences each).
 GRADE_SEED_OFFSET = {"low": 300_000, "medium": 310_000, "high": 320_000}
+MAX_COPIES = 10_000
+"""Copies of a grade (scenes drawn from other seeds) stay below the next grade's offset."""
 
 
 def vo_scene(grade: str, seed: int = 0, num_frames: int = 80, fps: float = 10.0,
-             image_size: tuple[int, int] = (640, 320),
+             image_size: tuple[int, int] = (640, 320), copy: int = 0,
              **fields: Any) -> tuple[StreetConfig, tuple[ScriptedCar, ...]]:
     """The config and scripted cars of a graded VO sequence.
 
     Args:
         grade: ``"low"``, ``"medium"`` or ``"high"``.
-        seed: base seed; the scene seed is ``seed + GRADE_SEED_OFFSET[grade]``.
+        seed: base seed; the scene seed is ``seed + GRADE_SEED_OFFSET[grade] + copy``.
         num_frames, fps, image_size: as in :class:`~dg_plugin.sim.StreetConfig`.
+        copy: which scene of the grade, in ``[0, MAX_COPIES)``: the same traffic settings
+            (and scripted cars) in another random street.
         **fields: other StreetConfig fields, overriding the grade's.
 
     Returns:
@@ -59,10 +63,13 @@ def vo_scene(grade: str, seed: int = 0, num_frames: int = 80, fps: float = 10.0,
     """
     if grade not in _GRADE_FIELDS:
         raise ValueError(f"unknown VO grade {grade!r}; valid: {', '.join(VO_GRADES)}")
+    if not 0 <= int(copy) < MAX_COPIES:
+        raise ValueError(f"copy must be in [0, {MAX_COPIES}), got {copy}")
     values: dict[str, Any] = {"ego_speed": (8.0, 12.0), **_GRADE_FIELDS[grade], **fields}
-    config = StreetConfig(seed=int(seed) + GRADE_SEED_OFFSET[grade], num_frames=int(num_frames),
+    config = StreetConfig(seed=int(seed) + GRADE_SEED_OFFSET[grade] + int(copy),
+                          num_frames=int(num_frames),
                           fps=float(fps), image_size=tuple(int(v) for v in image_size), **values)
     return config, (_HIGH_SCRIPTED if grade == "high" else ())
 
 
-__all__ = ["VO_GRADES", "GRADE_SEED_OFFSET", "vo_scene"]
+__all__ = ["VO_GRADES", "GRADE_SEED_OFFSET", "MAX_COPIES", "vo_scene"]

@@ -286,11 +286,33 @@ def vo(cfg: DictConfig) -> dict[str, Any]:
     return report
 
 
-def _summary(sequences: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    def mean(values: list) -> float | None:
-        values = [v for v in values if v is not None]
-        return float(np.mean(values)) if values else None
+def sequence_group(name: str) -> str:
+    """The group of a sequence: its name up to an ``@`` (``street_high@2`` is the second
+    scene of ``street_high``, :meth:`datamodules.street.StreetDataModule.raw_sequences`); a
+    name without one is its own group."""
+    return str(name).split("@", 1)[0]
 
+
+def _mean(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
+def group_means(sequences: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per :func:`sequence_group`: how many sequences, their mean 4-DoF and SE(3) ATE (over
+    the sequences that have one) and their tracking losses."""
+    groups: dict[str, list[Mapping[str, Any]]] = {}
+    for name, metrics in sequences.items():
+        groups.setdefault(sequence_group(name), []).append(metrics)
+    return {group: {"sequences": len(rows),
+                    "ate_4dof_rmse_mean": _mean([r["ate_4dof"]["rmse"] for r in rows]),
+                    "ate_se3_rmse_mean": _mean([r["ate_se3"]["rmse"] for r in rows]),
+                    "tracking_losses": int(sum(r["tracking_losses"] for r in rows))}
+            for group, rows in groups.items()}
+
+
+def _summary(sequences: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    mean = _mean
     rows = list(sequences.values())
     return {"ate_4dof_rmse_mean": mean([r["ate_4dof"]["rmse"] for r in rows]),
             "ate_se3_rmse_mean": mean([r["ate_se3"]["rmse"] for r in rows]),
@@ -299,7 +321,8 @@ def _summary(sequences: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
                                                  for r in rows]),
             "fps_mean": mean([r.get("fps") for r in rows]),
             "tracking_losses": int(sum(r["tracking_losses"] for r in rows)),
-            "reinitialisations": int(sum(r["reinitialisations"] for r in rows))}
+            "reinitialisations": int(sum(r["reinitialisations"] for r in rows)),
+            "groups": group_means(sequences)}
 
 
 def _sweep_dir() -> Path | None:
@@ -361,6 +384,17 @@ def write_comparison(sweep_dir: str | Path, baseline: str = "mnn") -> Path:
                      f"{_fmt(m['rpe_mean']['rotation_deg_per_m'], 4)} | "
                      f"{m['tracking_losses']} | {_fmt(m['inliers_on_moving_pct'], 1)} | "
                      f"{_fmt(m.get('fps'), 2)}{'' if m.get('features_cached', True) else '*'} |")
+    groups = sorted(((group, r["model"], m) for r in reports
+                     for group, m in group_means(r["sequences"]).items()),
+                    key=lambda row: (row[0], row[1]))
+    if any(m["sequences"] > 1 for _, _, m in groups):
+        lines += ["", "Per group of sequences (a grade and its further scenes, `name@k`): mean "
+                  "over its sequences.", "",
+                  "| group | sequences | model | mean ATE 4-DoF (m) | mean ATE SE(3) (m) | lost |",
+                  "|---|---:|---|---|---|---:|"]
+        lines += [f"| {group} | {m['sequences']} | {model} | {_fmt(m['ate_4dof_rmse_mean'])} | "
+                  f"{_fmt(m['ate_se3_rmse_mean'])} | {m['tracking_losses']} |"
+                  for group, model, m in groups]
     path = sweep_dir / COMPARISON_FILE
     write_atomic(path, "\n".join(lines) + "\n")
     return path

@@ -19,8 +19,10 @@ same keypoints, in fixed sweep folders under ``--out`` (default ``logs/release/<
 - ``street/``: ``eval.py data=street`` (the street test split, 112 pairs, 512 keypoints);
 - ``homography_<N>/``: ``eval.py data=homography`` (60 pairs of 3 photographs never trained
   on) at ``N`` keypoints per image, for each ``N`` of ``--photo-keypoints`` (512, 2048);
-- ``vo/``: ``vo.py data=street`` (the graded VO sequences low / medium / high); ``--skip-vo``
-  leaves the VO gates out of the table (reported as not run).
+- ``vo/``: ``vo.py data=street`` (the graded VO sequences low / medium / high;
+  ``--vo-per-grade K``: K scenes per grade, gated on each grade's mean ATE; ``--vo-arg``:
+  overrides of the VO runs only, e.g. the keyframe rule); ``--skip-vo`` leaves the VO gates
+  out of the table (reported as not run).
 
 The gates (never redefined here; the margins are options so that the table of an earlier
 release can be made again: ``--auc-margin 3 --correct-share 0.8 --photo-keypoints 512``):
@@ -64,8 +66,10 @@ def run(command: list[str]) -> None:
 
 def run_comparisons(out: Path, models: str, extra: Sequence[str],
                     photo_keypoints: Sequence[int], vo: bool = True,
-                    features: str = "disk") -> None:
-    """The multiruns of ``models`` (comma-separated ``model=`` choices) into ``out``."""
+                    features: str = "disk", vo_per_grade: int = 1,
+                    vo_extra: Sequence[str] = ()) -> None:
+    """The multiruns of ``models`` (comma-separated ``model=`` choices) into ``out``;
+    ``vo_per_grade`` scenes per graded VO sequence, ``vo_extra``: overrides of ``vo.py`` only."""
     run([sys.executable, "eval.py", "-m", f"model={models}", "data=street", f"features={features}",
          f"hydra.sweep.dir={out / 'street'}", *extra])
     for n in photo_keypoints:
@@ -73,8 +77,9 @@ def run_comparisons(out: Path, models: str, extra: Sequence[str],
              f"features={features}", f"features.max_keypoints={n}",
              f"hydra.sweep.dir={out / f'homography_{n}'}", *extra])
     if vo:
+        grades = [f"sequence_options={{per_grade: {vo_per_grade}}}"] if vo_per_grade > 1 else []
         run([sys.executable, "vo.py", "-m", f"model={models}", "data=street", f"features={features}",
-             f"hydra.sweep.dir={out / 'vo'}", *extra])
+             f"hydra.sweep.dir={out / 'vo'}", *grades, *extra, *vo_extra])
 
 
 def read_comparison(path: Path) -> dict[str, dict[str, float]]:
@@ -95,11 +100,20 @@ def read_comparison(path: Path) -> dict[str, dict[str, float]]:
 
 
 def read_vo(folder: Path) -> dict[str, dict[str, float]]:
+    """model -> graded sequence -> 4-DoF ATE (m): the mean over the grade's scenes where the
+    VO ran on several per grade (``--vo-per-grade``; :func:`dg_plugin.vo.run.group_means`)."""
+    from dg_plugin.vo.run import group_means
+
     out: dict[str, dict[str, float]] = {}
     for path in sorted(folder.glob("*/vo_metrics.json")):
         metrics = json.loads(path.read_text())
-        out[metrics["model"]] = {name: float(seq["ate_4dof"]["rmse"])
-                                 for name, seq in metrics["sequences"].items()}
+        groups = group_means(metrics["sequences"])
+        for group, m in groups.items():
+            if m["ate_4dof_rmse_mean"] is None:
+                raise ValueError(f"{path}: model={metrics['model']} has no ATE on {group} "
+                                 f"(no valid pose): its VO gate cannot be scored")
+        out[metrics["model"]] = {group: float(m["ate_4dof_rmse_mean"])
+                                 for group, m in groups.items()}
     if not out:
         raise FileNotFoundError(f"no */vo_metrics.json below {folder}: run without --no-run")
     return out
@@ -192,18 +206,27 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
                         help="smallest share of LightGlue's correct photograph matches")
     parser.add_argument("--skip-vo", action="store_true",
                         help="leave the VO comparison out (its gates are reported as not run)")
+    parser.add_argument("--vo-per-grade", type=int, default=1,
+                        help="scenes per graded VO sequence; the VO gates take each grade's "
+                             "mean ATE")
+    parser.add_argument("--vo-arg", action="append", default=[],
+                        help="extra Hydra override of the VO runs only, e.g. "
+                             "odometry.keyframe_inliers=100 (repeatable)")
     args = parser.parse_args(argv)
     try:
         photo_keypoints = [int(v) for v in args.photo_keypoints.split(",") if v]
     except ValueError:
         parser.error(f"--photo-keypoints: {args.photo_keypoints!r} is not a list of integers")
+    if args.vo_per_grade < 1:
+        parser.error(f"--vo-per-grade must be >= 1, got {args.vo_per_grade}")
     baseline = BASELINES[args.features]
     out = Path(args.out or ROOT / "logs" / "release" / args.features / "gates").resolve()
     candidates = [c for c in args.candidate.split(",") if c]
     if not args.no_run:
         run_comparisons(out, args.runs or ",".join(["mnn", baseline, *candidates]),
                         args.candidate_arg, photo_keypoints, vo=not args.skip_vo,
-                        features=args.features)
+                        features=args.features, vo_per_grade=args.vo_per_grade,
+                        vo_extra=args.vo_arg)
     folders = [out, *(path.resolve() for path in args.extra_out)]
 
     def merged(read, relative: str) -> dict:
