@@ -21,10 +21,25 @@ from typing import Iterator
 
 import torch
 from lightning import LightningDataModule
-from torch.utils.data import ConcatDataset, DataLoader, Sampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler
 
 from datamodules.base import PairDataModule, stage_splits
 from dg_plugin.batching import collate_pairs
+
+
+class WithoutLabels(Dataset):
+    """A training split whose pairs are marked ``labeled = False`` (a key of every pair): the
+    trainer (:class:`dg_plugin.lit_module.MatcherModule`) then learns from them only through a
+    teacher, never from their ground truth (distillation on pairs without labels)."""
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> dict:
+        return {**self.dataset[index], "labeled": False}
 
 
 class InterleavedBatches(Sampler[list[int]]):
@@ -94,11 +109,13 @@ class MixedDataModule(LightningDataModule):
         seed: seed of the batch order (the primary's own shuffle is not used).
         descriptor_dim: the descriptor size the models read (``data.descriptor_dim``); both
             inner datamodules must give descriptors of this size. None = the primary's.
+        secondary_labels: False marks the secondary training pairs as pairs without labels
+            (:class:`WithoutLabels`): a model with a teacher learns them from the teacher alone.
     """
 
     def __init__(self, primary: PairDataModule, secondary: PairDataModule,
                  secondary_every: int = 4, seed: int = 0,
-                 descriptor_dim: int | None = None) -> None:
+                 descriptor_dim: int | None = None, secondary_labels: bool = True) -> None:
         super().__init__()
         for name, value in (("primary", primary), ("secondary", secondary)):
             if not isinstance(value, PairDataModule):
@@ -116,6 +133,7 @@ class MixedDataModule(LightningDataModule):
                                  f"same features")
         self.primary, self.secondary = primary, secondary
         self.secondary_every, self.seed = int(secondary_every), int(seed)
+        self.secondary_labels = bool(secondary_labels)
 
     def _attach(self) -> None:
         # The inner datamodules prepare only the splits the trainer's entry point reads.
@@ -143,6 +161,8 @@ class MixedDataModule(LightningDataModule):
                                      self.secondary.hparams.batch_size, self.secondary_every,
                                      self.seed)
         workers = self.primary.hparams.num_workers
+        if not self.secondary_labels:
+            secondary = WithoutLabels(secondary)
         return DataLoader(ConcatDataset([primary, secondary]), batch_sampler=sampler,
                           num_workers=workers, collate_fn=collate_pairs,
                           pin_memory=self.primary.hparams.pin_memory,

@@ -24,6 +24,20 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def batch_labeled(batch: dict[str, Any]) -> bool:
+    """Whether the batch's pairs carry labels to learn from: False where every pair is marked
+    ``labeled = False`` (:class:`datamodules.mixed.WithoutLabels`); a batch mixing both is
+    refused (its loss would weigh the pairs unequally)."""
+    flags = batch.get("labeled")
+    if flags is None:
+        return True
+    flags = [bool(flag) for flag in (flags if isinstance(flags, (list, tuple)) else [flags])]
+    if len(set(flags)) > 1:
+        raise ValueError("a training batch mixes pairs with and without labels (labeled); "
+                         "give each batch pairs of one kind")
+    return flags[0]
+
+
 class MatcherModule(LightningModule):
     """Trains, validates and tests any registered matcher.
 
@@ -98,6 +112,12 @@ class MatcherModule(LightningModule):
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor | None:
         pred = self.matcher(batch)
         label_weight = self.hparams.label_weight
+        if not batch_labeled(batch):
+            if self._teacher is None:
+                raise ValueError("a training batch of pairs without labels (labeled=False, "
+                                 "data.secondary_labels=false) needs a teacher: set "
+                                 "model.teacher")
+            label_weight = 0.0  # learnt from the teacher alone
         if label_weight > 0:
             loss, terms = self.matcher.loss(pred, batch)
             loss = label_weight * loss

@@ -59,3 +59,34 @@ def test_module_teacher_is_frozen_and_not_saved():
     assert not any(key.startswith("_teacher") for key in module.state_dict())
     assert not any(p.requires_grad for p in module._teacher.parameters())
     assert module.hparams.teacher == "dynamicglue-disk"
+
+
+def test_pairs_without_labels_are_learnt_from_the_teacher_alone():
+    from datamodules.points import PointsDataModule
+    from dg_plugin.batching import collate_pairs
+    from dg_plugin.lit_module import MatcherModule, batch_labeled
+
+    conf = {"input_dim": 128, "descriptor_dim": 64, "n_layers": 2}
+    points = PointsDataModule(num_train=2, num_val=1, num_test=1, num_points=24,
+                              descriptor_dim=128)
+    points.setup("fit")
+    pairs = [points.data_train[index] for index in range(2)]
+    labeled = collate_pairs(pairs)
+    unlabeled = collate_pairs([{**pair, "labeled": False} for pair in pairs])
+    assert batch_labeled(labeled) and not batch_labeled(unlabeled)
+    with pytest.raises(ValueError, match="mixes pairs with and without labels"):
+        batch_labeled({**unlabeled, "labeled": [False, True]})
+    torch.manual_seed(0)
+    without_teacher = MatcherModule("dynamicglue", conf)
+    with pytest.raises(ValueError, match="needs a teacher: set model.teacher"):
+        without_teacher.training_step(unlabeled, 0)
+    torch.manual_seed(0)
+    module = MatcherModule("dynamicglue", conf, teacher="dynamicglue-disk", distill_weight=2.0)
+    module.log = lambda *args, **kwargs: None
+    loss = module.training_step(unlabeled, 0)
+    pred = module.matcher(unlabeled)
+    distill, _ = module._distillation(pred, unlabeled)
+    torch.testing.assert_close(loss, 2.0 * distill)  # no label term
+    with_labels = module.training_step(labeled, 0)
+    label_loss, _ = module.matcher.loss(pred, labeled)
+    torch.testing.assert_close(with_labels, label_loss + 2.0 * distill)

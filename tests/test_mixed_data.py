@@ -86,6 +86,15 @@ def test_batches_come_whole_from_each_datamodule():
             assert firsts <= primary_keypoints
             sources.append(("P", len(firsts)))
     assert sources == [("P", 4), ("S", 2)] * 3
+    assert all("labeled" not in batch for batch in batches)
+    # pairs without labels: the secondary batches alone are marked, the pairs unchanged
+    unlabeled = MixedDataModule(primary, secondary, secondary_every=1, seed=0,
+                                secondary_labels=False)
+    unlabeled.setup("fit")
+    marked = list(unlabeled.train_dataloader())
+    assert [batch.get("labeled") for batch in marked] == [None, [False, False]] * 3
+    for plain, batch in zip(batches, marked):
+        assert torch.equal(plain["keypoints0"], batch["keypoints0"])
     # validation and test are the primary's alone
     assert len(mixed.val_dataloader().dataset) == 3
     mixed.setup("test")

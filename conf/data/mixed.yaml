@@ -13,3 +13,4 @@ _target_: datamodules.mixed.MixedDataModule
 secondary_every: 4              # primary batches between two secondary batches (>= 1)
 seed: 0                         # seed of the batch order (per epoch; resumable)
 descriptor_dim: ${data.primary.descriptor_dim}  # what the models read; both inner ones must agree
+secondary_labels: true          # false: the secondary training pairs are pairs without labels, learnt only from a teacher (model.teacher)
