@@ -5,11 +5,13 @@
     python bench/equal_time.py                           # 512 / 1024 / 2048 / 4096 keypoints
     python bench/equal_time.py --sizes 512,2048 --repeats 5
     python bench/equal_time.py --street logs/equal_time/street.json   # add street AUC@20 cells
+    python bench/equal_time.py --matchers 'dynamicglue-lg-disk,dynamicglue-lg-disk@depth_confidence=0.9'
 
 A user with a time budget picks the keypoint count too, so every matcher is measured at every
 count: kornia's LightGlue with the authors' DISK weights (adaptive as shipped: early exit and
 pruning; the reference of ``make bench``), the shipped DynamicGlue models and MNN; any zoo
-name can be added (``--matchers``). Inputs are the real viewpoint pair of
+name can be added (``--matchers``; ``name@key=value+key=value`` sets inference arguments of
+``load_matcher``). Inputs are the real viewpoint pair of
 ``make bench`` (OpenCV's graf1 -> graf3 at 1280 px, DISK strongest-first, :mod:`bench_inputs`),
 whose true homography ``H1to3p.xml`` gives the correct matches (within 3 px); ms per pair is
 the matcher's forward, 2 torch threads, median of ``--repeats`` after a warm-up, matchers
@@ -76,14 +78,32 @@ def count_correct(matches0: torch.Tensor, keypoints0: torch.Tensor, keypoints1: 
     return int((error <= CORRECT_PX).sum())
 
 
-def build(name: str) -> Any:
-    """``inputs -> outputs`` of zoo name ``name``, or of :data:`KORNIA_LIGHTGLUE`: kornia's
-    LightGlue with the authors' DISK weights, adaptive as shipped (the reference implementation
-    of ``make bench``)."""
+def matcher_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"name"`` or ``"name@key=value+key=value"`` (inference arguments of
+    :func:`dg_plugin.load_matcher`, values read as YAML scalars) -> ``(name, arguments)``."""
+    import yaml
+
+    name, _, settings = spec.partition("@")
+    arguments: dict[str, Any] = {}
+    for item in filter(None, settings.split("+")):
+        key, equals, value = item.partition("=")
+        if not equals or not key:
+            raise ValueError(f"matcher {spec!r}: {item!r} is not key=value")
+        arguments[key] = yaml.safe_load(value)
+    return name, arguments
+
+
+def build(spec: str) -> Any:
+    """``inputs -> outputs`` of a zoo matcher (:func:`matcher_spec`: a name, optionally with
+    inference arguments), or of :data:`KORNIA_LIGHTGLUE`: kornia's LightGlue with the authors'
+    DISK weights, adaptive as shipped (the reference implementation of ``make bench``)."""
+    name, arguments = matcher_spec(spec)
     if name != KORNIA_LIGHTGLUE:
         from dg_plugin import load_matcher
 
-        return load_matcher(name)
+        return load_matcher(name, **arguments)
+    if arguments:
+        raise ValueError(f"matcher {spec!r}: {KORNIA_LIGHTGLUE} takes no arguments")
     from bench_matchers import pretrained_kornia_lightglue
 
     matcher = pretrained_kornia_lightglue("adaptive")

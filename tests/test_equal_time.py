@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -33,3 +34,14 @@ def test_table_cells():
     lines = text.splitlines()
     assert lines[2] == "| `mnn` | 512 | 2 | 300 | 150 | 50.0 | 91.23 |"
     assert lines[3] == "| `lightglue-disk` | 2048 | 1234 | 900 | - | - | - |"
+
+
+def test_matcher_specs_carry_inference_arguments():
+    assert equal_time.matcher_spec("mnn") == ("mnn", {})
+    assert equal_time.matcher_spec("dynamicglue-lg-disk@depth_confidence=0.9+width_confidence=-1"
+                                   ) == ("dynamicglue-lg-disk",
+                                         {"depth_confidence": 0.9, "width_confidence": -1})
+    with pytest.raises(ValueError, match="'depth' is not key=value"):
+        equal_time.matcher_spec("dynamicglue-lg-disk@depth")
+    matcher = equal_time.build("dynamicglue-disk@filter_threshold=0.3")
+    assert matcher.matcher.filter_threshold == 0.3
