@@ -175,7 +175,11 @@ def write_plot(path: Path, rows: list[dict[str, Any]]) -> None:
     rows = [row for row in rows if "correct" in row]
     if not rows:
         return
-    width, height, left, right, top, bottom = 1000, 620, 80, 230, 30, 60
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    names = list(dict.fromkeys(row["matcher"] for row in rows))
+    legend = max(cv2.getTextSize(name, font, 0.55, 1)[0][0] for name in names)
+    right = max(230, legend + 30)  # the legend's longest name fits
+    width, height, left, top, bottom = 770 + right, 620, 80, 30, 60
     image = np.full((height, width, 3), 255, np.uint8)
     xs = [math.log10(max(row["ms"], 0.1)) for row in rows]
     x_low, x_high = math.floor(min(xs)), math.ceil(max(xs))
@@ -187,7 +191,6 @@ def write_plot(path: Path, rows: list[dict[str, Any]]) -> None:
         v = height - bottom - correct / y_high * (height - top - bottom)
         return int(round(u)), int(round(v))
 
-    font = cv2.FONT_HERSHEY_SIMPLEX
     cv2.rectangle(image, (left, top), (width - right, height - bottom), (0, 0, 0), 1)
     for exponent in range(x_low, x_high + 1):
         u, _ = to_pixel(10 ** exponent, 0)
@@ -202,8 +205,9 @@ def write_plot(path: Path, rows: list[dict[str, Any]]) -> None:
                 cv2.LINE_AA)
     cv2.putText(image, "correct matches", (left + 5, top + 18), font, 0.5, (0, 0, 0), 1,
                 cv2.LINE_AA)
-    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14)]
-    for index, name in enumerate(dict.fromkeys(row["matcher"] for row in rows)):
+    colours = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14),
+               (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+    for index, name in enumerate(names):
         colour = colours[index % len(colours)][::-1]
         points = [(to_pixel(row["ms"], row["correct"]), row["keypoints"])
                   for row in rows if row["matcher"] == name]
