@@ -96,3 +96,22 @@ def test_vo_gates_read_each_grades_mean_over_its_scenes(load_tool, tmp_path):
     (tmp_path / "mnn" / "vo_metrics.json").unlink()
     assert gates.read_vo(tmp_path) == {"cand": {"street_low": pytest.approx(0.4),
                                                 "street_high": 0.9}}
+
+
+def test_vo_ranking_gate_passes_only_where_every_grade_keeps_its_order(load_tool):
+    gates = load_tool("release_gates")
+    street, photos, vo = tables(candidate_auc=89.2, candidate_correct_2048=3700.0)
+    flipped = {model: dict(grades) for model, grades in vo.items()}
+    flipped["cand"]["street_high"] = 0.9  # worst on high with this setting, best before
+    same = gates.vo_ranking({"kf=100": vo, "kf=120": vo})
+    assert same == {"labels": ["kf=100", "kf=120"],
+                    "holds": {"street_low": True, "street_medium": True, "street_high": True}}
+    changed = gates.vo_ranking({"kf=100": vo, "kf=120": flipped})
+    assert not changed["holds"]["street_high"] and changed["holds"]["street_low"]
+    rows = {row["gate"]: row for row in gates.gate_rows(street, photos, vo, "cand",
+                                                        vo_ranking=changed)}
+    row = rows["VO ranking under kf=100 / kf=120"]
+    assert row["candidate"] == "changes (street_high)" and not row["passed"]
+    assert "| holds | - |" in gates.markdown(
+        gates.gate_rows(street, photos, vo, "cand", vo_ranking=same), "cand")
+    assert gates.default_keyframe_inliers() == 120

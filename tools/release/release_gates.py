@@ -21,8 +21,11 @@ same keypoints, in fixed sweep folders under ``--out`` (default ``logs/release/<
   on) at ``N`` keypoints per image, for each ``N`` of ``--photo-keypoints`` (512, 2048);
 - ``vo/``: ``vo.py data=street`` (the graded VO sequences low / medium / high;
   ``--vo-per-grade K``: K scenes per grade, gated on each grade's mean ATE; ``--vo-arg``:
-  overrides of the VO runs only, e.g. the keyframe rule); ``--skip-vo`` leaves the VO gates
-  out of the table (reported as not run).
+  overrides of the VO runs only); ``--skip-vo`` leaves the VO gates out of the table
+  (reported as not run);
+- ``vo_keyframe<K>/``, with ``--vo-keyframe-shift N``: the same VO sweep with
+  ``odometry.keyframe_inliers`` moved by -N and +N, for the gate that the VO table's ranking
+  holds (every grade orders the matchers alike under all three settings).
 
 The gates (never redefined here; the margins are options so that the table of an earlier
 release can be made again: ``--auc-margin 3 --correct-share 0.8 --photo-keypoints 512``):
@@ -33,7 +36,8 @@ release can be made again: ``--auc-margin 3 --correct-share 0.8 --photo-keypoint
   homography) at least ``--correct-share`` (90%) of LightGlue's, P (the mean over pairs) at
   least its;
 - VO: ATE (4-DoF RMSE) at most LightGlue's on medium and high, below MNN's on all three
-  (XFeat: at most LighterGlue's on all three).
+  (XFeat: at most LighterGlue's on all three); with ``--vo-keyframe-shift``, the ranking of
+  every grade the same under the three keyframe settings.
 
 "LightGlue" above means the authors' matcher of ``--features``.
 
@@ -51,6 +55,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))  # dg_plugin and tools.analysis from a checkout
 BASELINES = {"disk": "lightglue_pretrained", "xfeat": "lighterglue_pretrained"}
 BASELINE = BASELINES["disk"]
 # Sequences whose VO ATE must be at most the baseline's (every one must also beat MNN's).
@@ -67,9 +72,11 @@ def run(command: list[str]) -> None:
 def run_comparisons(out: Path, models: str, extra: Sequence[str],
                     photo_keypoints: Sequence[int], vo: bool = True,
                     features: str = "disk", vo_per_grade: int = 1,
-                    vo_extra: Sequence[str] = ()) -> None:
+                    vo_extra: Sequence[str] = (), vo_keyframes: Sequence[int] = ()) -> None:
     """The multiruns of ``models`` (comma-separated ``model=`` choices) into ``out``;
-    ``vo_per_grade`` scenes per graded VO sequence, ``vo_extra``: overrides of ``vo.py`` only."""
+    ``vo_per_grade`` scenes per graded VO sequence, ``vo_extra``: overrides of ``vo.py`` only;
+    ``vo_keyframes``: further VO sweeps with these ``odometry.keyframe_inliers``, into
+    ``vo_keyframe<value>/``."""
     run([sys.executable, "eval.py", "-m", f"model={models}", "data=street", f"features={features}",
          f"hydra.sweep.dir={out / 'street'}", *extra])
     for n in photo_keypoints:
@@ -80,6 +87,10 @@ def run_comparisons(out: Path, models: str, extra: Sequence[str],
         grades = [f"sequence_options={{per_grade: {vo_per_grade}}}"] if vo_per_grade > 1 else []
         run([sys.executable, "vo.py", "-m", f"model={models}", "data=street", f"features={features}",
              f"hydra.sweep.dir={out / 'vo'}", *grades, *extra, *vo_extra])
+        for value in vo_keyframes:
+            run([sys.executable, "vo.py", "-m", f"model={models}", "data=street",
+                 f"features={features}", f"hydra.sweep.dir={out / f'vo_keyframe{value}'}",
+                 *grades, *extra, *vo_extra, f"odometry.keyframe_inliers={value}"])
 
 
 def read_comparison(path: Path) -> dict[str, dict[str, float]]:
@@ -119,11 +130,34 @@ def read_vo(folder: Path) -> dict[str, dict[str, float]]:
     return out
 
 
+def default_keyframe_inliers() -> int:
+    """``odometry.keyframe_inliers`` of ``conf/vo.yaml``: the VO table's own setting."""
+    import yaml
+
+    return int(yaml.safe_load((ROOT / "conf" / "vo.yaml").read_text())["odometry"]
+               ["keyframe_inliers"])
+
+
+def vo_ranking(tables: dict[str, dict[str, dict[str, float]]]) -> dict[str, Any]:
+    """``{"labels", "holds": grade -> bool}`` from setting label -> (:func:`read_vo`) model ->
+    grade -> ATE: whether each grade ranks the matchers alike under every setting
+    (``tools/analysis/vo_ranking.py``)."""
+    from tools.analysis.vo_ranking import rankings
+
+    settings = {label: {} for label in tables}
+    for label, table in tables.items():
+        for model, grades in table.items():
+            for grade, ate in grades.items():
+                settings[label].setdefault(grade, {})[model] = ate
+    return {"labels": list(tables),
+            "holds": {grade: result["holds"] for grade, result in rankings(settings).items()}}
+
+
 def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate: str,
               auc_margin: float = 1.0, correct_share: float = 0.9,
               baseline: str = BASELINE,
-              vo_versus_baseline: Sequence[str] = VO_VERSUS_BASELINE["disk"]
-              ) -> list[dict[str, Any]]:
+              vo_versus_baseline: Sequence[str] = VO_VERSUS_BASELINE["disk"],
+              vo_ranking: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """The gate table: one row per gate with both values, the rule and whether it passed.
 
     Args:
@@ -136,6 +170,8 @@ def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate:
         baseline: the reference model's name in the tables; each row holds its value under
             the key ``"baseline"``.
         vo_versus_baseline: the sequences whose ATE must be at most the baseline's.
+        vo_ranking: the sensitivity test of the VO table, or None (not run: no row):
+            ``{"labels": [setting, ...], "holds": {grade: bool}}`` (:func:`vo_ranking`).
     """
     s_c, s_l = street[candidate], street[baseline]
     rows: list[dict[str, Any]] = []
@@ -159,6 +195,12 @@ def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate:
             f">= {100 * correct_share:.0f}% of LightGlue's ({correct_share * correct_l:.0f}); "
             f"{100 * correct_c / correct_l:.0f}% of it", correct_c >= correct_share * correct_l)
         add(f"photos @{n} P (%)", h_c["P"], h_l["P"], ">= LightGlue's", h_c["P"] >= h_l["P"])
+    if vo is not None and vo_ranking is not None:
+        changed = [grade for grade, holds in vo_ranking["holds"].items() if not holds]
+        rows.append({"gate": f"VO ranking under {' / '.join(vo_ranking['labels'])}",
+                     "candidate": "holds" if not changed else f"changes ({', '.join(changed)})",
+                     "baseline": "-", "rule": "every grade orders the matchers alike",
+                     "passed": not changed})
     for sequence in SEQUENCES if vo is not None else ():
         ate_c, ate_l, ate_m = vo[candidate][sequence], vo[baseline][sequence], vo["mnn"][sequence]
         if sequence in vo_versus_baseline:
@@ -174,8 +216,9 @@ def markdown(rows: list[dict[str, Any]], candidate: str,
              "|---|---|---|---|---|"]
     for row in rows:
         digits = 3 if row["gate"].startswith("VO") else 0 if "correct" in row["gate"] else 2
-        lines.append(f"| {row['gate']} | {row['candidate']:.{digits}f} | "
-                     f"{row['baseline']:.{digits}f} | "
+        cells = [value if isinstance(value, str) else f"{value:.{digits}f}"
+                 for value in (row["candidate"], row["baseline"])]
+        lines.append(f"| {row['gate']} | {cells[0]} | {cells[1]} | "
                      f"{row['rule']} | {'yes' if row['passed'] else '**no**'} |")
     return "\n".join(lines) + "\n"
 
@@ -209,6 +252,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--vo-per-grade", type=int, default=1,
                         help="scenes per graded VO sequence; the VO gates take each grade's "
                              "mean ATE")
+    parser.add_argument("--vo-keyframe-shift", type=int, default=0,
+                        help="also run the VO with odometry.keyframe_inliers moved by -N and +N "
+                             "and gate whether the ranking of every grade holds (0: not run)")
     parser.add_argument("--vo-arg", action="append", default=[],
                         help="extra Hydra override of the VO runs only, e.g. "
                              "odometry.keyframe_inliers=100 (repeatable)")
@@ -219,6 +265,11 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         parser.error(f"--photo-keypoints: {args.photo_keypoints!r} is not a list of integers")
     if args.vo_per_grade < 1:
         parser.error(f"--vo-per-grade must be >= 1, got {args.vo_per_grade}")
+    if args.vo_keyframe_shift < 0:
+        parser.error(f"--vo-keyframe-shift must be >= 0, got {args.vo_keyframe_shift}")
+    keyframes = default_keyframe_inliers()
+    shifted = ([keyframes - args.vo_keyframe_shift, keyframes + args.vo_keyframe_shift]
+               if args.vo_keyframe_shift and not args.skip_vo else [])
     baseline = BASELINES[args.features]
     out = Path(args.out or ROOT / "logs" / "release" / args.features / "gates").resolve()
     candidates = [c for c in args.candidate.split(",") if c]
@@ -226,7 +277,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         run_comparisons(out, args.runs or ",".join(["mnn", baseline, *candidates]),
                         args.candidate_arg, photo_keypoints, vo=not args.skip_vo,
                         features=args.features, vo_per_grade=args.vo_per_grade,
-                        vo_extra=args.vo_arg)
+                        vo_extra=args.vo_arg, vo_keyframes=shifted)
     folders = [out, *(path.resolve() for path in args.extra_out)]
 
     def merged(read, relative: str) -> dict:
@@ -245,6 +296,15 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     tables = {"street": street, **{f"homography_{n}": t for n, t in photos.items()}}
     if vo is not None:
         tables["vo"] = vo
+    ranking = None
+    if shifted:
+        by_setting = {value: merged(read_vo, f"vo_keyframe{value}") for value in shifted}
+        tables.update({f"vo_keyframe{value}": table for value, table in by_setting.items()})
+        by_setting[keyframes] = vo
+        models = ("mnn", baseline, *candidates)
+        ranking = vo_ranking({f"keyframe_inliers={value}":
+                              {m: by_setting[value][m] for m in models if m in by_setting[value]}
+                              for value in sorted(by_setting)})
     for name, table in tables.items():
         for model in ("mnn", baseline, *candidates):
             if model not in table:
@@ -254,7 +314,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     for candidate in candidates:
         candidate_rows = gate_rows(street, photos, vo, candidate, args.auc_margin,
                                    args.correct_share, baseline,
-                                   VO_VERSUS_BASELINE[args.features])
+                                   VO_VERSUS_BASELINE[args.features], ranking)
         rows += [{**row, "model": candidate} for row in candidate_rows]
         texts.append(markdown(candidate_rows, candidate,
                               "LightGlue (authors', adaptive)" if args.features == "disk"
