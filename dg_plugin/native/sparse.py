@@ -7,7 +7,9 @@ over memory of the size of the graph, which dominate its time on a CPU. The kern
 edge's rows once, with an online softmax (running maximum), and adds the edge-feature terms of
 the cross blocks (a logit bias ``w_h . a_e`` and a value term ``U_h a_e``, summed as
 ``U_h (sum_e alpha_e a_e)``) without materialising them per edge. It runs on PyTorch's OpenMP
-threads (``native/parallel.h``).
+threads (``native/parallel.h``). Sources that every target shares (the self graph's anchors)
+are cheaper as one dense attention block than as gathered edges: the kernel then returns each
+softmax's log-sum-exp and :func:`merge_softmax` joins the two.
 """
 
 from __future__ import annotations
