@@ -157,7 +157,8 @@ def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate:
               auc_margin: float = 1.0, correct_share: float = 0.9,
               baseline: str = BASELINE,
               vo_versus_baseline: Sequence[str] = VO_VERSUS_BASELINE["disk"],
-              vo_ranking: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+              vo_ranking: dict[str, Any] | None = None, reference: str = "LightGlue"
+              ) -> list[dict[str, Any]]:
     """The gate table: one row per gate with both values, the rule and whether it passed.
 
     Args:
@@ -172,6 +173,7 @@ def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate:
         vo_versus_baseline: the sequences whose ATE must be at most the baseline's.
         vo_ranking: the sensitivity test of the VO table, or None (not run: no row):
             ``{"labels": [setting, ...], "holds": {grade: bool}}`` (:func:`vo_ranking`).
+        reference: the baseline's name in the rules' text (``"LighterGlue"`` for XFeat).
     """
     s_c, s_l = street[candidate], street[baseline]
     rows: list[dict[str, Any]] = []
@@ -181,20 +183,20 @@ def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate:
                      "passed": bool(passed)})
 
     for key in ("M_mov", "K_mov"):
-        add(f"street {key} (%)", s_c[key], s_l[key], f"<= 25% of LightGlue's "
+        add(f"street {key} (%)", s_c[key], s_l[key], f"<= 25% of {reference}'s "
             f"({0.25 * s_l[key]:.2f}); {100 * s_c[key] / s_l[key]:.0f}% of it",
             s_c[key] <= 0.25 * s_l[key])
     add("street AUC@20", s_c["AUC@20"], s_l["AUC@20"],
-        f">= LightGlue - {auc_margin:g} ({s_l['AUC@20'] - auc_margin:.2f})",
+        f">= {reference} - {auc_margin:g} ({s_l['AUC@20'] - auc_margin:.2f})",
         s_c["AUC@20"] >= s_l["AUC@20"] - auc_margin)
-    add("street P (%)", s_c["P"], s_l["P"], ">= LightGlue's", s_c["P"] >= s_l["P"])
+    add("street P (%)", s_c["P"], s_l["P"], f">= {reference}'s", s_c["P"] >= s_l["P"])
     for n, table in sorted(photos.items()):
         h_c, h_l = table[candidate], table[baseline]
         correct_c, correct_l = h_c["correct"], h_l["correct"]
         add(f"photos @{n} correct matches", correct_c, correct_l,
-            f">= {100 * correct_share:.0f}% of LightGlue's ({correct_share * correct_l:.0f}); "
+            f">= {100 * correct_share:.0f}% of {reference}'s ({correct_share * correct_l:.0f}); "
             f"{100 * correct_c / correct_l:.0f}% of it", correct_c >= correct_share * correct_l)
-        add(f"photos @{n} P (%)", h_c["P"], h_l["P"], ">= LightGlue's", h_c["P"] >= h_l["P"])
+        add(f"photos @{n} P (%)", h_c["P"], h_l["P"], f">= {reference}'s", h_c["P"] >= h_l["P"])
     if vo is not None and vo_ranking is not None:
         changed = [grade for grade, holds in vo_ranking["holds"].items() if not holds]
         rows.append({"gate": f"VO ranking under {' / '.join(vo_ranking['labels'])}",
@@ -204,7 +206,7 @@ def gate_rows(street: dict, photos: dict[int, dict], vo: dict | None, candidate:
     for sequence in SEQUENCES if vo is not None else ():
         ate_c, ate_l, ate_m = vo[candidate][sequence], vo[baseline][sequence], vo["mnn"][sequence]
         if sequence in vo_versus_baseline:
-            add(f"VO ATE {sequence} (m)", ate_c, ate_l, "<= LightGlue's", ate_c <= ate_l)
+            add(f"VO ATE {sequence} (m)", ate_c, ate_l, f"<= {reference}'s", ate_c <= ate_l)
         rows.append({"gate": f"VO ATE {sequence} (m) vs MNN", "candidate": ate_c,
                      "baseline": ate_l, "rule": f"< MNN's ({ate_m:.3f})", "passed": ate_c < ate_m})
     return rows
@@ -314,7 +316,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     for candidate in candidates:
         candidate_rows = gate_rows(street, photos, vo, candidate, args.auc_margin,
                                    args.correct_share, baseline,
-                                   VO_VERSUS_BASELINE[args.features], ranking)
+                                   VO_VERSUS_BASELINE[args.features], ranking,
+                                   "LightGlue" if args.features == "disk" else "LighterGlue")
         rows += [{**row, "model": candidate} for row in candidate_rows]
         texts.append(markdown(candidate_rows, candidate,
                               "LightGlue (authors', adaptive)" if args.features == "disk"
