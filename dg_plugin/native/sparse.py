@@ -51,9 +51,10 @@ def csr_attention(query: Tensor, key: Tensor, value: Tensor, rowptr: Tensor, col
             result can be merged with a softmax over other sources (:func:`merge_softmax`).
 
     Returns:
-        ``(N, H, C)`` (with ``return_lse``: and the ``(N, H)`` log-sum-exp), or None when the kernel cannot take these inputs (disabled or not built,
-        not CPU float32 / contiguous, recording autograd, sizes beyond its limits, or logits
-        that are not finite), so that the caller runs the PyTorch reference.
+        ``(N, H, C)`` (with ``return_lse``: and the ``(N, H)`` log-sum-exp), or None when
+        the kernel cannot take these inputs (disabled or not built, not CPU float32 /
+        contiguous, recording autograd, sizes beyond its limits, or logits that are not
+        finite), so that the caller runs the PyTorch reference.
     """
     library = native.library("sparse")
     tensors = (query, key, value, rowptr, cols, edge_attr, logit_weight, value_weight)

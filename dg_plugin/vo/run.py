@@ -312,14 +312,13 @@ def group_means(sequences: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[st
 
 
 def _summary(sequences: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    mean = _mean
     rows = list(sequences.values())
-    return {"ate_4dof_rmse_mean": mean([r["ate_4dof"]["rmse"] for r in rows]),
-            "ate_se3_rmse_mean": mean([r["ate_se3"]["rmse"] for r in rows]),
-            "rpe_translation_pct_mean": mean([r["rpe_mean"]["translation_pct"] for r in rows]),
-            "rpe_rotation_deg_per_m_mean": mean([r["rpe_mean"]["rotation_deg_per_m"]
+    return {"ate_4dof_rmse_mean": _mean([r["ate_4dof"]["rmse"] for r in rows]),
+            "ate_se3_rmse_mean": _mean([r["ate_se3"]["rmse"] for r in rows]),
+            "rpe_translation_pct_mean": _mean([r["rpe_mean"]["translation_pct"] for r in rows]),
+            "rpe_rotation_deg_per_m_mean": _mean([r["rpe_mean"]["rotation_deg_per_m"]
                                                  for r in rows]),
-            "fps_mean": mean([r.get("fps") for r in rows]),
+            "fps_mean": _mean([r.get("fps") for r in rows]),
             "tracking_losses": int(sum(r["tracking_losses"] for r in rows)),
             "reinitialisations": int(sum(r["reinitialisations"] for r in rows)),
             "groups": group_means(sequences)}

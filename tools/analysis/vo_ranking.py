@@ -43,7 +43,8 @@ def read_sweep(folder: Path) -> dict[str, dict[str, float]]:
         for group, values in group_means(report["sequences"]).items():
             ate = values["ate_4dof_rmse_mean"]
             if ate is None:
-                raise ValueError(f"{path}: model={report['model']} has no ATE on {group}")
+                raise ValueError(f"{path}: model={report['model']} has no ATE on {group} "
+                                 f"(no valid pose): its ranking cannot be scored")
             out.setdefault(group, {})[report["model"]] = float(ate)
     return out
 

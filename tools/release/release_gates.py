@@ -110,24 +110,25 @@ def read_comparison(path: Path) -> dict[str, dict[str, float]]:
     return rows
 
 
+def _transpose(table: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
+    """``a -> b -> value`` as ``b -> a -> value``."""
+    out: dict[str, dict[str, float]] = {}
+    for outer, inner in table.items():
+        for key, value in inner.items():
+            out.setdefault(key, {})[outer] = value
+    return out
+
+
 def read_vo(folder: Path) -> dict[str, dict[str, float]]:
     """model -> graded sequence -> 4-DoF ATE (m): the mean over the grade's scenes where the
-    VO ran on several per grade (``--vo-per-grade``; :func:`dg_plugin.vo.run.group_means`)."""
-    from dg_plugin.vo.run import group_means
+    VO ran on several per grade (``--vo-per-grade``; read by
+    ``tools/analysis/vo_ranking.py``'s :func:`read_sweep`)."""
+    from tools.analysis.vo_ranking import read_sweep
 
-    out: dict[str, dict[str, float]] = {}
-    for path in sorted(folder.glob("*/vo_metrics.json")):
-        metrics = json.loads(path.read_text())
-        groups = group_means(metrics["sequences"])
-        for group, m in groups.items():
-            if m["ate_4dof_rmse_mean"] is None:
-                raise ValueError(f"{path}: model={metrics['model']} has no ATE on {group} "
-                                 f"(no valid pose): its VO gate cannot be scored")
-        out[metrics["model"]] = {group: float(m["ate_4dof_rmse_mean"])
-                                 for group, m in groups.items()}
-    if not out:
-        raise FileNotFoundError(f"no */vo_metrics.json below {folder}: run without --no-run")
-    return out
+    try:
+        return _transpose(read_sweep(folder))
+    except FileNotFoundError as error:
+        raise FileNotFoundError(f"{error}: run without --no-run") from error
 
 
 def default_keyframe_inliers() -> int:
@@ -144,11 +145,7 @@ def vo_ranking(tables: dict[str, dict[str, dict[str, float]]]) -> dict[str, Any]
     (``tools/analysis/vo_ranking.py``)."""
     from tools.analysis.vo_ranking import rankings
 
-    settings = {label: {} for label in tables}
-    for label, table in tables.items():
-        for model, grades in table.items():
-            for grade, ate in grades.items():
-                settings[label].setdefault(grade, {})[model] = ate
+    settings = {label: _transpose(table) for label, table in tables.items()}
     return {"labels": list(tables),
             "holds": {grade: result["holds"] for grade, result in rankings(settings).items()}}
 
