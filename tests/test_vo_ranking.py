@@ -36,3 +36,24 @@ def test_a_ranking_holds_only_where_every_setting_orders_the_models_alike(load_t
     with pytest.raises(ValueError, match="other groups or models"):
         ranking.main([f"100:{tmp_path / 's1'}", f"x:{tmp_path / 's3'}",
                       "--out", str(tmp_path / "out")])
+
+
+def test_scenes_needed_is_the_hardest_pairs_two_standard_error_count(load_tool, tmp_path):
+    ranking = load_tool("vo_ranking")
+    # a - b per (setting, scene): 0.1, -0.1 | 0.3, 0.1 -> mean 0.1, sd sqrt(0.08 / 3):
+    # (2 * 0.1633 / 0.1)^2 = 10.67 -> 11 scenes; c is about 1 m worse than both everywhere
+    # (1 scene); c has no "low@2" under s2, so its pairs have the 3 samples it has
+    write_sweep(tmp_path / "s1", {"a": {"low": 0.3, "low@2": 0.2}, "b": {"low": 0.2, "low@2": 0.3},
+                                  "c": {"low": 1.3, "low@2": 1.3}})
+    write_sweep(tmp_path / "s2", {"a": {"low": 0.6, "low@2": 0.4}, "b": {"low": 0.3, "low@2": 0.3},
+                                  "c": {"low": 1.6}})
+    scenes = {label: ranking.read_scenes(tmp_path / label) for label in ("s1", "s2")}
+    needed = ranking.scenes_needed(scenes)["low"]
+    assert needed["pair"] == ["a", "b"] and needed["scenes"] == 2
+    assert needed["gap"] == pytest.approx(0.1) and needed["sd"] == pytest.approx((0.08 / 3) ** 0.5)
+    assert needed["needed"] == 11
+    # equal means: no number of scenes orders the pair
+    write_sweep(tmp_path / "s3", {"a": {"low": 0.3}, "b": {"low": 0.3}})
+    assert ranking.scenes_needed({"s3": ranking.read_scenes(tmp_path / "s3")})["low"]["needed"] is None
+    text = ranking.scenes_markdown(ranking.scenes_needed(scenes))
+    assert "| low | 2 | a vs b | 0.100 | 0.163 | 11 |" in text

@@ -6,6 +6,7 @@ with the authors' dense LightGlue: the measurement that picks the self graph.
     python tools/analysis/self_graphs.py                        # quality on the validation splits
     python tools/analysis/self_graphs.py --timing               # ms per pair at 512 / 2048 / 4096
     python tools/analysis/self_graphs.py --arg ckpt_path=<run>/checkpoints/<best>.ckpt
+    python tools/analysis/self_graphs.py --only "dense self" --checkpoint "dense self=<best>.ckpt"
 
 Every candidate is ``model=dynamicglue_lg`` with the authors' LightGlue-DISK weights (or the
 checkpoint's) and the cross graph of the model (10 most similar keypoints, both directions,
@@ -15,7 +16,13 @@ no pruning), so that the graph alone makes the difference:
 - ``photos@512`` / ``photos@2048``: the homography validation split (20 pairs of real
   photographs never trained on, ``data=homography``), correct matches (within 3 px of the
   true homography) summed over the pairs and the mean precision P;
-- ``street``: AUC@20 of the street validation split (4 sequences, 224 pairs, 512 keypoints).
+- ``street``: AUC@20 of the street validation split (4 sequences, 224 pairs, 512 keypoints),
+  with its precision, M_mov and K_mov.
+
+After fine-tuning, ``--checkpoint NAME=PATH`` gives a candidate its own checkpoint (quality and
+timing); ``dynamicglue-lg-disk (shipped)`` is the shipped weights. Compare fine-tuned candidates
+at one threshold (``--arg model.matcher_conf.filter_threshold=0.2``): a checkpoint carries the
+threshold it was validated at.
 
 ``--timing`` measures the adaptive models as shipped (LightGlue's early exit and pruning on)
 on the viewpoint pair of ``make bench`` (OpenCV's graf1 -> graf3, or the astronaut warp
@@ -54,6 +61,7 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
     "40 nearest + 128 anchors (score)": ("model=dynamicglue_lg", "model.matcher_conf.k_self=40"),
     "20 nearest + 256 anchors (score)": ("model=dynamicglue_lg",
                                          "model.matcher_conf.num_anchors=256"),
+    "dynamicglue-lg-disk (shipped)": ("model=dynamicglue_lg_disk",),
 }
 
 
@@ -95,7 +103,8 @@ def quality(candidates: dict[str, tuple[str, ...]], extra: Sequence[str],
             data = COLUMNS[column]
             metrics = evaluate_split([*base, *data])
             row[column] = {"correct": metrics["num_correct"], "P": metrics["precision"],
-                           "auc@20": metrics.get("auc@20")}
+                           "auc@20": metrics.get("auc@20"), "m_mov": metrics.get("m_mov"),
+                           "k_mov": metrics.get("k_mov")}
             print(f"[self_graphs] {name} {column}: {row[column]}", flush=True)
         rows[name] = row
     return rows
@@ -104,7 +113,7 @@ def quality(candidates: dict[str, tuple[str, ...]], extra: Sequence[str],
 def quality_table(rows: dict[str, dict]) -> str:
     reference = rows.get("LightGlue, dense (authors')")
     lines = ["| self graph | photos 512: correct (P) | photos 2048: correct (P) | "
-             "street AUC@20 |", "|---|---:|---:|---:|"]
+             "street AUC@20 | street P / M_mov / K_mov |", "|---|---:|---:|---:|---:|"]
     for name, row in rows.items():
         cells = []
         for column in ("photos@512", "photos@2048"):
@@ -115,7 +124,10 @@ def quality_table(rows: dict[str, dict]) -> str:
             share = (f", {100 * correct / reference[column]['correct']:.0f}%"
                      if reference and reference.get(column, {}).get("correct") else "")
             cells.append(f"{correct:.0f} (P {100 * precision:.1f}{share})")
-        cells.append(f"{100 * row['street']['auc@20']:.2f}" if "street" in row else "-")
+        street = row.get("street")
+        cells.append(f"{100 * street['auc@20']:.2f}" if street else "-")
+        cells.append(" / ".join(f"{100 * street[key]:.2f}" for key in ("P", "m_mov", "k_mov"))
+                     if street and street.get("m_mov") is not None else "-")
         lines.append(f"| {name} | {' | '.join(cells)} |")
     return "\n".join(lines)
 
@@ -157,9 +169,11 @@ def timing(candidates: dict[str, tuple[str, ...]], sizes: Sequence[int], repeats
 
     torch.set_num_threads(2)
     pair = viewpoint_pair(max(sizes))
-    modules = {name: load_module(apply_model_overrides(compose_config(
-        "eval", [*model, "features=disk", "data=homography", *extra])), None).eval()
+    configs = {name: apply_model_overrides(compose_config(
+        "eval", [*model, "features=disk", "data=homography", *extra]))
         for name, model in candidates.items()}
+    modules = {name: load_module(cfg, cfg.get("ckpt_path")).eval()
+               for name, cfg in configs.items()}
     times: dict[str, dict[int, list[float]]] = {name: {n: [] for n in sizes} for name in modules}
     with torch.no_grad():
         for n in sizes:
@@ -195,6 +209,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         help="candidate names to run (repeatable; default all)")
     parser.add_argument("--arg", action="append", default=[],
                         help="extra Hydra override of every run (repeatable)")
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                        help="a fine-tuned candidate's checkpoint (repeatable)")
     parser.add_argument("--out", type=Path, default=ROOT / "logs" / "self_graphs")
     args = parser.parse_args(argv)
     unknown = [name for name in args.only if name not in CANDIDATES]
@@ -202,6 +218,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
         parser.error(f"--only: unknown candidates {unknown}; valid: {list(CANDIDATES)}")
     candidates = {name: model for name, model in CANDIDATES.items()
                   if not args.only or name in args.only}
+    for item in args.checkpoint:
+        name, equals, path = item.partition("=")
+        if not equals or name not in candidates or not Path(path).is_file():
+            parser.error(f"--checkpoint {item!r}: expected NAME=PATH with NAME a chosen "
+                         f"candidate ({list(candidates)}) and PATH an existing checkpoint file")
+        candidates[name] = (*candidates[name], f"ckpt_path={Path(path).resolve()}")
     args.out.mkdir(parents=True, exist_ok=True)
     if args.timing:
         sizes = [int(v) for v in args.sizes.split(",")]

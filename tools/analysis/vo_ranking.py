@@ -16,6 +16,14 @@ all of them. This is the sensitivity test of the release gates' VO table
 inliers is noise, not a property of the matchers. Prints a markdown table (the ATEs with each
 model's rank, then whether each group's ranking holds) and writes it with the numbers to
 ``--out`` (``vo_ranking.md`` / ``.json``).
+
+It also estimates how many scenes per group a ranking would take to hold
+(:func:`scenes_needed`): for every pair of models of a group, the ATE difference of each scene
+under each setting is one sample; with their mean gap ``d`` and standard deviation ``s``, the
+sign of the mean over ``n`` scenes is two standard errors clear of zero once
+``n >= (2 s / d) ** 2``. The group's estimate is its hardest pair's. It treats the observed gap
+as the true one and the scenes as independent draws, so it is an order of magnitude, not a
+guarantee.
 """
 
 from __future__ import annotations
@@ -47,6 +55,70 @@ def read_sweep(folder: Path) -> dict[str, dict[str, float]]:
                                  f"(no valid pose): its ranking cannot be scored")
             out.setdefault(group, {})[report["model"]] = float(ate)
     return out
+
+
+def read_scenes(folder: Path) -> dict[str, dict[str, dict[str, float]]]:
+    """group -> model -> sequence -> 4-DoF ATE (m) of one ``vo.py -m`` sweep folder."""
+    from dg_plugin.vo.run import sequence_group
+
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for path in sorted(Path(folder).glob("*/vo_metrics.json")):
+        report = json.loads(path.read_text())
+        for name, metrics in report["sequences"].items():
+            ate = metrics["ate_4dof"]["rmse"]
+            if ate is not None:  # a sequence without a valid pose has no sample
+                out.setdefault(sequence_group(name), {}).setdefault(report["model"], {})[name] = \
+                    float(ate)
+    if not out:
+        raise FileNotFoundError(f"no */vo_metrics.json below {folder}")
+    return out
+
+
+def scenes_needed(scenes: dict[str, dict[str, dict[str, dict[str, float]]]],
+                  z: float = 2.0) -> dict[str, dict[str, Any]]:
+    """Per group: the hardest pair of models to order and the scenes per group it would take.
+
+    ``scenes``: setting -> :func:`read_scenes`. For each pair of models, one sample per scene
+    and setting where both have an ATE: the difference of their ATEs. ``needed`` is
+    ``ceil((z s / |d|)^2)`` for the samples' mean ``d`` and standard deviation ``s`` (None for
+    equal means: no number of scenes orders them), the group's the largest over its pairs;
+    ``scenes`` is how many scenes the group has. A group of one model is left out.
+    """
+    import itertools
+    import math
+
+    import numpy as np
+
+    labels = list(scenes)
+    out: dict[str, dict[str, Any]] = {}
+    for group, models in scenes[labels[0]].items():
+        names = sorted(models)
+        rows = []
+        for a, b in itertools.combinations(names, 2):
+            diffs = np.array([ates[a][seq] - ates[b][seq]
+                              for ates in (scenes[label].get(group, {}) for label in labels)
+                              for seq in sorted(set(ates.get(a, {})) & set(ates.get(b, {})))])
+            if diffs.size == 0:
+                raise ValueError(f"group {group!r}: {a} and {b} share no sequence with an ATE")
+            gap = float(diffs.mean())
+            spread = float(diffs.std(ddof=1)) if diffs.size > 1 else 0.0
+            needed = None if gap == 0.0 else max(1, math.ceil((z * spread / abs(gap)) ** 2))
+            rows.append({"pair": [a, b], "gap": gap, "sd": spread, "needed": needed})
+        if rows:
+            hardest = max(rows, key=lambda r: math.inf if r["needed"] is None else r["needed"])
+            out[group] = {"scenes": len({seq for ates in models.values() for seq in ates}),
+                          **hardest}
+    return out
+
+
+def scenes_markdown(needed: dict[str, dict[str, Any]]) -> str:
+    lines = ["| group | scenes | hardest pair | mean ATE gap (m) | sd of a scene's gap (m) "
+             "| scenes needed |", "|---|---:|---|---:|---:|---:|"]
+    for group, row in needed.items():
+        count = "unbounded (equal means)" if row["needed"] is None else f"{row['needed']}"
+        lines.append(f"| {group} | {row['scenes']} | {row['pair'][0]} vs {row['pair'][1]} | "
+                     f"{abs(row['gap']):.3f} | {row['sd']:.3f} | {count} |")
+    return "\n".join(lines)
 
 
 def rankings(settings: dict[str, dict[str, dict[str, float]]]) -> dict[str, Any]:
@@ -92,6 +164,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--out", type=Path, default=ROOT / "logs" / "vo_ranking")
     args = parser.parse_args(argv)
     settings: dict[str, dict[str, dict[str, float]]] = {}
+    scenes: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
     for run in args.runs:
         label, colon, folder = run.partition(":")
         if not colon or not label or not folder:
@@ -99,17 +172,20 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         if label in settings:
             parser.error(f"label {label!r} is given twice")
         settings[label] = read_sweep(Path(folder))
+        scenes[label] = read_scenes(Path(folder))
     if len(settings) < 2:
         parser.error("give at least two settings to compare")
     ranked = rankings(settings)
-    text = markdown(settings, ranked)
+    needed = scenes_needed(scenes)
+    text = markdown(settings, ranked) + "\n\n" + scenes_markdown(needed)
     print(text)
     from dg_plugin.io import write_atomic
 
     args.out.mkdir(parents=True, exist_ok=True)
     write_atomic(args.out / "vo_ranking.md", text + "\n")
     write_atomic(args.out / "vo_ranking.json",
-                 json.dumps({"ates": settings, "rankings": ranked}, indent=1))
+                 json.dumps({"ates": settings, "rankings": ranked, "scenes_needed": needed},
+                            indent=1))
     return ranked
 
 
