@@ -115,3 +115,28 @@ def test_vo_ranking_gate_passes_only_where_every_grade_keeps_its_order(load_tool
     assert "| holds | - |" in gates.markdown(
         gates.gate_rows(street, photos, vo, "cand", vo_ranking=same), "cand")
     assert gates.default_keyframe_inliers() == 120
+
+
+def test_a_model_run_here_wins_over_an_earlier_folders_result(load_tool, tmp_path):
+    gates = load_tool("release_gates")
+
+    def write(folder, rows):
+        """rows: model -> (AUC@20, P, correct) in every comparison of the gates."""
+        for split in ("street", "homography_512", "homography_2048"):
+            (folder / split).mkdir(parents=True)
+            lines = ["model,AUC@20,P,M_mov,K_mov,overrides,run_dir"]
+            for model, (auc, precision, correct) in rows.items():
+                run = folder / split / model
+                run.mkdir()
+                (run / "metrics.json").write_text(json.dumps({"test/num_correct": correct}))
+                lines.append(f"{model},{auc},{precision},0.1,1.0,x,{run}")
+            (folder / split / "comparison.csv").write_text("\n".join(lines) + "\n")
+
+    write(tmp_path / "earlier", {"mnn": (80.0, 90.0, 100), BASE: (90.0, 99.0, 1000),
+                                 "cand": (70.0, 90.0, 10)})
+    write(tmp_path / "now", {"cand": (89.5, 99.5, 950)})
+    rows = gates.main(["--candidate", "cand", "--no-run", "--skip-vo",
+                       "--out", str(tmp_path / "now"), "--extra-out", str(tmp_path / "earlier")])
+    values = {row["gate"]: row for row in rows}
+    assert values["street AUC@20"]["candidate"] == 89.5 and values["street AUC@20"]["passed"]
+    assert values["photos @512 correct matches"]["candidate"] == 950

@@ -236,7 +236,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
                              "candidates); e.g. only a new candidate, with --extra-out naming "
                              "an earlier --out that holds the others")
     parser.add_argument("--extra-out", action="append", default=[], type=Path,
-                        help="an earlier --out whose results are read too (repeatable)")
+                        help="an earlier --out whose results are read too (repeatable); "
+                             "a model run here keeps this run's results")
     parser.add_argument("--candidate-arg", action="append", default=[],
                         help="extra Hydra override of every run (repeatable)")
     parser.add_argument("--no-run", action="store_true", help="only tabulate existing results")
@@ -280,8 +281,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     folders = [out, *(path.resolve() for path in args.extra_out)]
 
     def merged(read, relative: str) -> dict:
+        # this run's results win over the earlier folders', the first --extra-out over later ones
         table: dict = {}
-        for folder in folders:
+        for folder in reversed(folders):
             if (folder / relative).exists():
                 table.update(read(folder / relative))
         if not table:

@@ -8,9 +8,11 @@
     python tools/release/train_release.py --recipe xfeat  # dynamicglue-xfeat (make release-xfeat)
 
 ``--recipe lg`` (docs/models/dynamicglue-lg-disk.md) is one stage,
-``release_lg_street_mixed``: from the authors' LightGlue-DISK weights, the street scenes with
-every truly moving keypoint non-matchable and one batch of homography photographs after every
-four street batches; it is exported as float16 to ``dg_plugin/pretrained/dynamicglue-lg-disk``.
+``release_lg_dense_street_mixed`` (run folder ``logs/release/disk/lg_street_mixed_dense_self``):
+from the authors' LightGlue-DISK weights, with LightGlue's dense self attention and
+DynamicGlue's sparse cross graph, the street scenes with every truly moving keypoint
+non-matchable and one batch of homography photographs after every four street batches; it is
+exported as float16 to ``dg_plugin/pretrained/dynamicglue-lg-disk``.
 ``--recipe xfeat`` (docs/models/dynamicglue-xfeat.md) is the same stage on XFeat keypoints from
 the authors' LighterGlue (``release_xfeat_street_mixed``, run folder
 ``logs/release/xfeat/street_mixed``), exported in float32 to ``dg_plugin/pretrained/dynamicglue-xfeat``.
@@ -50,10 +52,11 @@ STAGES = (("1_homography", "release_disk_homography"), ("1b_wallpapers", "releas
           ("2_street", "release_disk_street"))
 DEFAULT_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-disk"
 # dynamicglue-lg-disk (docs/models/dynamicglue-lg-disk.md): one stage from the authors'
-# LightGlue-DISK weights, exported as float16 (the package's size limit).
-LG_STAGES = (("lg_street_mixed", "release_lg_street_mixed"),)
+# LightGlue-DISK weights (v2: dense self attention, sparse cross graph), exported as float16
+# (the package's size limit).
+LG_STAGES = (("lg_street_mixed_dense_self", "release_lg_dense_street_mixed"),)
 LG_OUT = ROOT / "dg_plugin" / "pretrained" / "dynamicglue-lg-disk"
-LG_FILTER_THRESHOLD = 0.2  # chosen on validation (docs/models/dynamicglue-lg-disk.md)
+LG_FILTER_THRESHOLD = 0.5  # chosen on validation (docs/models/dynamicglue-lg-disk.md)
 # dynamicglue-xfeat (docs/models/dynamicglue-xfeat.md): the lg stage on XFeat keypoints, from
 # the authors' LighterGlue.
 XFEAT_STAGES = (("street_mixed", "release_xfeat_street_mixed"),)
