@@ -94,3 +94,17 @@ def test_a_flipped_byte_is_refused(tmp_path, name):
     weights.write_bytes(bytes(content))
     with pytest.raises(WeightsIntegrityError, match="model.safetensors.*sha256"):
         load_matcher(folder)
+
+
+@pytest.mark.parametrize("config", ["dynamicglue_disk", "dynamicglue_lg_disk", "dynamicglue_xfeat"])
+def test_the_hydra_preset_runs_at_the_shipped_operating_point(config):
+    """conf/model/<preset>.yaml passes its inference settings to the shipped weights, so its
+    filter_threshold must be the one recorded with them (else eval.py / vo.py / the release
+    gates would score another operating point than load_matcher's)."""
+    import yaml
+
+    root = Path(__file__).resolve().parents[1]
+    conf = yaml.safe_load((root / "conf" / "model" / f"{config}.yaml").read_text())
+    shipped = json.loads((root / "dg_plugin" / "pretrained" / conf["matcher"] / "config.json")
+                         .read_text())
+    assert conf["matcher_conf"]["filter_threshold"] == shipped["matcher_conf"]["filter_threshold"]

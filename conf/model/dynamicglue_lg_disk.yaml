@@ -7,7 +7,7 @@ _target_: dg_plugin.lit_module.MatcherModule
 matcher: dynamicglue-lg-disk    # zoo preset (dg_plugin.registry): dynamicglue_lg with the shipped weights
 matcher_conf:
   input_dim: ${data.descriptor_dim}  # must be the weights' 128: features=disk
-  filter_threshold: 0.2         # minimum assignment probability of a match: the shipped operating point, chosen on validation (model card)
+  filter_threshold: 0.5         # minimum assignment probability of a match: the shipped operating point, chosen on validation (model card)
   depth_confidence: 0.95        # inference early stopping; -1 disables
   width_confidence: 0.99        # inference point pruning; -1 disables
 optimizer:
