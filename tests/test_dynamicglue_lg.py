@@ -356,3 +356,38 @@ def test_merged_softmaxes_are_the_joint_softmax():
     parts[0][0], parts[1][0] = 0.0, -math.inf
     expected = torch.softmax(logits[0, :, 3:], -1) @ values[3:]
     torch.testing.assert_close(merge_softmax(*parts)[0], expected)
+
+
+def test_new_input_projection_keeps_every_other_weight_of_the_authors():
+    """LighterGlue's layers on 128-d descriptors: every weight but the input projection is the
+    authors' (compared with the plain LighterGlue, built independently), the projection is a
+    new 128 -> 96 map, and a checkpoint's architecture_conf rebuilds the same model."""
+    reference = LightGlue(weights="xfeat").state_dict()
+    model = DynamicGlueLG(weights="xfeat", input_dim=128, new_input_projection=True)
+    ours = model.state_dict()
+    assert model.input_dim == 128 and model.descriptor_dim == 96 and model.n_layers == 6
+    assert tuple(ours["input_projection.weight"].shape) == (96, 128)
+    shared = [key for key in reference if not key.startswith("input_projection.")]
+    assert shared and all(torch.equal(ours[key], reference[key]) for key in shared)
+    assert tuple(reference["input_projection.weight"].shape) == (96, 64)
+
+    conf = DynamicGlueLG.architecture_conf({"weights": "xfeat", "input_dim": 128,
+                                            "new_input_projection": True})
+    assert conf["weights"] is None and conf["input_dim"] == 128
+    assert conf["descriptor_dim"] == 96 and not conf["new_input_projection"]
+    rebuilt = DynamicGlueLG(**conf)
+    rebuilt.load_state_dict(ours, strict=True)
+    pair = make_pair(40, 35)
+    with torch.no_grad():
+        a, b = model.eval()(pair), rebuilt.eval()(pair)
+    assert torch.equal(a["matches0"], b["matches0"])
+    assert torch.allclose(a["log_assignment"][0], b["log_assignment"][0])
+
+
+def test_new_input_projection_needs_the_authors_weights_and_input_dim():
+    with pytest.raises(ValueError, match="input_dim=128 contradicts"):
+        DynamicGlueLG(weights="xfeat", input_dim=128)
+    with pytest.raises(ValueError, match="new_input_projection needs the authors' weights"):
+        DynamicGlueLG(weights=None, input_dim=128, new_input_projection=True)
+    with pytest.raises(ValueError, match="new_input_projection needs input_dim"):
+        DynamicGlueLG(weights="xfeat", new_input_projection=True)

@@ -93,6 +93,16 @@ def shipped_folder(weights: str) -> Path:
     return Path(__file__).resolve().parents[1] / "pretrained" / weights
 
 
+def shipped_base(weights: str) -> tuple[str, bool]:
+    """``(authors' weights, new_input_projection)`` that the shipped weights ``weights`` were
+    fine-tuned from, read from their ``config.json`` (:data:`SHIPPED`'s entry when it names
+    none): the architecture they keep, all of it or all but the input projection."""
+    path = shipped_folder(weights) / "config.json"
+    conf = (json.loads(path.read_text()).get("matcher_conf") or {}) if path.is_file() else {}
+    base = conf.get("weights") or SHIPPED[weights]
+    return (SHIPPED[weights] if base in SHIPPED else base), bool(conf.get("new_input_projection"))
+
+
 def release_preset(weights: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """``(fixed, defaults)`` arguments of the zoo preset of shipped weights ``weights``: the
     architecture and graphs stored in their ``config.json`` (a contradicting argument is an
@@ -386,6 +396,11 @@ class DynamicGlueLG(LightGlue):
         depth: keep only the first ``depth`` layers of the architecture (and of the weights
             it starts from: their heads and confidence classifiers too; LightGlue's
             confidence thresholds follow the new depth); None keeps all ``n_layers``.
+        new_input_projection: with the authors' ``weights``, take every weight but the input
+            projection from them and learn a new one from ``input_dim`` (which may then differ
+            from theirs) to their width: the transformer of one feature's matcher warm-starts
+            a matcher for another feature (LighterGlue's 96-d layers on DISK's 128-d
+            descriptors). False (default): ``input_dim`` must be the weights'.
         edge_features: add the five epipolar / time features to the cross attention.
         use_time: False zeroes the time-difference feature (and ``t0/1`` are not needed).
         epipolar_eps, fallback_distance, max_distance: as for
@@ -404,7 +419,8 @@ class DynamicGlueLG(LightGlue):
                  edge_features: bool = True, use_time: bool = True,
                  epipolar_eps: float = 1e-8, fallback_distance: float = 1e2,
                  max_distance: float = 1e4, moving_loss_weight: float = 1.0,
-                 depth: int | None = None, **lightglue: Any) -> None:
+                 depth: int | None = None, new_input_projection: bool = False,
+                 **lightglue: Any) -> None:
         if self_graph not in SELF_GRAPHS:
             raise ValueError(f"self_graph must be one of {SELF_GRAPHS}, got {self_graph!r}")
         if anchors not in ANCHOR_RULES:
@@ -419,10 +435,40 @@ class DynamicGlueLG(LightGlue):
             raise ValueError(f"moving_loss_weight must be > 0, got {moving_loss_weight}")
         shipped = weights if weights in SHIPPED else None
         if shipped is not None:
-            base = pretrained_config(SHIPPED[shipped])
-            for field in ARCHITECTURE_FIELDS:
+            base_name, own_input = shipped_base(shipped)
+            base = pretrained_config(base_name)
+            for field in ARCHITECTURE_FIELDS[1:] if own_input else ARCHITECTURE_FIELDS:
                 lightglue.setdefault(field, getattr(base, field))
+            new_input_projection = False  # the shipped weights hold their input projection
+        transferred = None
+        if new_input_projection:
+            if weights is None or shipped is not None:
+                raise ValueError("new_input_projection needs the authors' weights (weights="
+                                 f"'disk', 'aliked' or 'xfeat'), got weights={weights!r}")
+            if lightglue.get("input_dim") is None:
+                raise ValueError("new_input_projection needs input_dim, the size of the new "
+                                 "descriptors")
+            base = pretrained_config(weights)
+            for field in ARCHITECTURE_FIELDS[1:]:  # all but input_dim
+                lightglue.setdefault(field, getattr(base, field))
+            for key in ("filter_threshold", "depth_confidence", "width_confidence"):
+                if lightglue.get(key) is None:
+                    lightglue[key] = getattr(base, key)
+            transferred, weights = weights, None
         super().__init__(weights=None if shipped else weights, **lightglue)
+        if transferred is not None:
+            from dg_plugin.models.lightglue import load_pretrained_state_dict
+
+            state_dict = {key: value for key, value in
+                          load_pretrained_state_dict(transferred).items()
+                          if not key.startswith("input_projection.")}
+            missing, unexpected = self.load_state_dict(state_dict, strict=False)
+            left = [key for key in missing if not key.startswith("input_projection.")]
+            if left or unexpected:
+                raise RuntimeError(f"the {transferred!r} weights do not fit the model: missing "
+                                   f"{left}, unexpected {list(unexpected)}")
+            weights = transferred
+        self.new_input_projection = bool(new_input_projection)
         if depth is not None:
             if not 1 <= depth <= self.n_layers:
                 raise ValueError(f"depth must be between 1 and n_layers={self.n_layers} (the "
@@ -470,7 +516,20 @@ class DynamicGlueLG(LightGlue):
         """:meth:`LightGlue.architecture_conf` with ``weights=None``: a model whose weights come
         from a checkpoint is built without reading the authors' file."""
         weights = conf.get("weights", "disk")
-        weights = SHIPPED.get(weights, weights)  # a shipped model keeps its base's architecture
+        new_input = bool(conf.get("new_input_projection"))
+        if weights in SHIPPED:  # a shipped model keeps its base's architecture
+            weights, own_input = shipped_base(weights)
+            new_input = new_input or own_input
+        if new_input and weights is not None:
+            # the weights' architecture but the data's input_dim
+            input_dim = conf.get("input_dim")
+            if input_dim is None:
+                raise ValueError("new_input_projection needs input_dim, the size of the new "
+                                 "descriptors")
+            settings = LightGlue.architecture_conf({**conf, "weights": weights,
+                                                    "input_dim": None})
+            return {**settings, "input_dim": input_dim, "weights": None,
+                    "new_input_projection": False}
         settings = LightGlue.architecture_conf({**conf, "weights": weights})
         return {**settings, "weights": None}
 
