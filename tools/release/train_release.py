@@ -7,6 +7,7 @@
     python tools/release/train_release.py --recipe lg     # dynamicglue-lg-disk (make release-lg)
     python tools/release/train_release.py --recipe xfeat  # dynamicglue-xfeat (make release-xfeat)
     python tools/release/train_release.py --recipe lg-once  # the cross-graph-once candidate
+    python tools/release/train_release.py --recipe lg-small  # the small distilled candidate
 
 ``--recipe lg`` (docs/models/dynamicglue-lg-disk.md) is one stage,
 ``release_lg_dense_street_mixed`` (run folder ``logs/release/disk/lg_street_mixed_dense_self``):
@@ -20,6 +21,12 @@ descriptors, the sparse self graph (20 nearest + 128 anchors) and the first 6 of
 ``logs/release/disk/lg_street_mixed_once_sparse6``), exported as float16 to
 ``logs/release/dynamicglue-lg-disk/export-once`` (beside the lg recipe's export; the shipped
 folder changes only by ``tools/release/promote.py --source``).
+``--recipe lg-small`` distils ``dynamicglue-lg-disk`` into the authors' LighterGlue
+transformer (6 layers, 96-d) with a new input projection for DISK, the cross graph once and
+the sparse self graph (``distill_lg_small_street_mixed``, run folder
+``logs/release/disk/lg_small_distill``); ``--recipe lg-small-dense`` the same with dense self
+attention (``logs/release/disk/lg_small_dense_distill``). Both export in float32 to
+``logs/release/dynamicglue-lg-disk/export-small`` / ``export-small-dense``.
 ``--recipe xfeat`` (docs/models/dynamicglue-xfeat.md) is the same stage on XFeat keypoints from
 the authors' LighterGlue (``release_xfeat_street_mixed``, run folder
 ``logs/release/xfeat/street_mixed``), exported in float32 (for ``dg_plugin/pretrained/dynamicglue-xfeat``).
@@ -74,6 +81,13 @@ LG_ONCE_STAGES = (("lg_street_mixed_once_sparse6", "release_lg_once_sparse_stree
 # --allow-architecture-change`.
 LG_ONCE_OUT = ROOT / "logs" / "release" / "dynamicglue-lg-disk" / "export-once"
 LG_ONCE_FILTER_THRESHOLD = 0.7  # the grid's rule on validation at step 60 (docs/profile.md)
+# The small candidates (docs/profile.md): LighterGlue's 96-d transformer with a new DISK input
+# projection, the cross graph once, distilled from dynamicglue-lg-disk; sparse or dense self.
+LG_SMALL_STAGES = (("lg_small_distill", "distill_lg_small_street_mixed"),)
+LG_SMALL_OUT = ROOT / "logs" / "release" / "dynamicglue-lg-disk" / "export-small"
+LG_SMALL_DENSE_STAGES = (("lg_small_dense_distill", "distill_lg_small_dense_street_mixed"),)
+LG_SMALL_DENSE_OUT = ROOT / "logs" / "release" / "dynamicglue-lg-disk" / "export-small-dense"
+LG_SMALL_FILTER_THRESHOLD = 0.5  # placeholder: set from the validation sweep (docs/profile.md)
 # dynamicglue-xfeat (docs/models/dynamicglue-xfeat.md): the lg stage on XFeat keypoints, from
 # the authors' LighterGlue.
 XFEAT_STAGES = (("street_mixed", "release_xfeat_street_mixed"),)
@@ -83,6 +97,9 @@ XFEAT_FILTER_THRESHOLD = 0.12  # chosen on validation (docs/models/dynamicglue-x
 RECIPES = {"disk": (STAGES, DEFAULT_OUT, "disk", None, False),
            "lg": (LG_STAGES, LG_OUT, "disk", LG_FILTER_THRESHOLD, True),
            "lg-once": (LG_ONCE_STAGES, LG_ONCE_OUT, "disk", LG_ONCE_FILTER_THRESHOLD, True),
+           "lg-small": (LG_SMALL_STAGES, LG_SMALL_OUT, "disk", LG_SMALL_FILTER_THRESHOLD, False),
+           "lg-small-dense": (LG_SMALL_DENSE_STAGES, LG_SMALL_DENSE_OUT, "disk",
+                              LG_SMALL_FILTER_THRESHOLD, False),
            "xfeat": (XFEAT_STAGES, XFEAT_OUT, "xfeat", XFEAT_FILTER_THRESHOLD, False)}
 # The operating point of the shipped weights, chosen on the validation splits only
 # (docs/models/dynamicglue-disk.md "Threshold"): the highest threshold of the grid whose street val AUC@20 stays
@@ -150,7 +167,9 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--log-dir", default=str(ROOT / "logs"), help="paths.log_dir")
     parser.add_argument("--recipe", default="disk", choices=sorted(RECIPES),
                         help="disk: dynamicglue-disk's three stages; lg: dynamicglue-lg-disk; "
-                             "lg-once: its cross-graph-once candidate; xfeat: dynamicglue-xfeat")
+                             "lg-once: its cross-graph-once candidate; lg-small / "
+                             "lg-small-dense: the small distilled candidates; xfeat: "
+                             "dynamicglue-xfeat")
     parser.add_argument("--stages", nargs="*", default=None,
                         choices=sorted({name for recipe in RECIPES.values()
                                         for name, _ in recipe[0]}),
