@@ -21,6 +21,9 @@ model:
   optimizer:
     lr: 1.0e-4
 
+trainer:
+  max_steps: 350
+
 hydra:
   run:
     dir: ${paths.log_dir}/release/disk/lg_small_dense_distill

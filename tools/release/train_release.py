@@ -24,8 +24,11 @@ folder changes only by ``tools/release/promote.py --source``).
 ``--recipe lg-small`` distils ``dynamicglue-lg-disk`` into the authors' LighterGlue
 transformer (6 layers, 96-d) with a new input projection for DISK, the cross graph once and
 the sparse self graph (``distill_lg_small_street_mixed``, run folder
-``logs/release/disk/lg_small_distill``); ``--recipe lg-small-dense`` the same with dense self
-attention (``logs/release/disk/lg_small_dense_distill``). Both export in float32 to
+``logs/release/disk/lg_small_distill``); ``--recipe lg-small-dense`` adds two stages, each
+from the best checkpoint of the one before: dense self attention and twice the photographs
+(``distill_lg_small_dense_street_mixed``, ``logs/release/disk/lg_small_dense_distill``), then
+the photographs at 2048 keypoints (``distill_lg_small_dense2048_street_mixed``,
+``logs/release/disk/lg_small_dense2048_distill``). Both export in float32 to
 ``logs/release/dynamicglue-lg-disk/export-small`` / ``export-small-dense``.
 ``--recipe xfeat`` (docs/models/dynamicglue-xfeat.md) is the same stage on XFeat keypoints from
 the authors' LighterGlue (``release_xfeat_street_mixed``, run folder
@@ -85,7 +88,9 @@ LG_ONCE_FILTER_THRESHOLD = 0.7  # the grid's rule on validation at step 60 (docs
 # projection, the cross graph once, distilled from dynamicglue-lg-disk; sparse or dense self.
 LG_SMALL_STAGES = (("lg_small_distill", "distill_lg_small_street_mixed"),)
 LG_SMALL_OUT = ROOT / "logs" / "release" / "dynamicglue-lg-disk" / "export-small"
-LG_SMALL_DENSE_STAGES = (("lg_small_dense_distill", "distill_lg_small_dense_street_mixed"),)
+LG_SMALL_DENSE_STAGES = (*LG_SMALL_STAGES,
+                         ("lg_small_dense_distill", "distill_lg_small_dense_street_mixed"),
+                         ("lg_small_dense2048_distill", "distill_lg_small_dense2048_street_mixed"))
 LG_SMALL_DENSE_OUT = ROOT / "logs" / "release" / "dynamicglue-lg-disk" / "export-small-dense"
 LG_SMALL_FILTER_THRESHOLD = 0.5  # placeholder: set from the validation sweep (docs/profile.md)
 # dynamicglue-xfeat (docs/models/dynamicglue-xfeat.md): the lg stage on XFeat keypoints, from
