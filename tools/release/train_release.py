@@ -92,7 +92,9 @@ LG_SMALL_DENSE_STAGES = (*LG_SMALL_STAGES,
                          ("lg_small_dense_distill", "distill_lg_small_dense_street_mixed"),
                          ("lg_small_dense2048_distill", "distill_lg_small_dense2048_street_mixed"))
 LG_SMALL_DENSE_OUT = ROOT / "logs" / "release" / "dynamicglue-lg-disk" / "export-small-dense"
-LG_SMALL_FILTER_THRESHOLD = 0.5  # placeholder: set from the validation sweep (docs/profile.md)
+# Their operating points by the rule of the lg recipe on validation (docs/profile.md).
+LG_SMALL_FILTER_THRESHOLD = 0.3
+LG_SMALL_DENSE_FILTER_THRESHOLD = 0.1
 # dynamicglue-xfeat (docs/models/dynamicglue-xfeat.md): the lg stage on XFeat keypoints, from
 # the authors' LighterGlue.
 XFEAT_STAGES = (("street_mixed", "release_xfeat_street_mixed"),)
@@ -104,7 +106,7 @@ RECIPES = {"disk": (STAGES, DEFAULT_OUT, "disk", None, False),
            "lg-once": (LG_ONCE_STAGES, LG_ONCE_OUT, "disk", LG_ONCE_FILTER_THRESHOLD, True),
            "lg-small": (LG_SMALL_STAGES, LG_SMALL_OUT, "disk", LG_SMALL_FILTER_THRESHOLD, False),
            "lg-small-dense": (LG_SMALL_DENSE_STAGES, LG_SMALL_DENSE_OUT, "disk",
-                              LG_SMALL_FILTER_THRESHOLD, False),
+                              LG_SMALL_DENSE_FILTER_THRESHOLD, False),
            "xfeat": (XFEAT_STAGES, XFEAT_OUT, "xfeat", XFEAT_FILTER_THRESHOLD, False)}
 # The operating point of the shipped weights, chosen on the validation splits only
 # (docs/models/dynamicglue-disk.md "Threshold"): the highest threshold of the grid whose street val AUC@20 stays
@@ -187,6 +189,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
                         help="filter_threshold stored with the exported weights (default: "
                              f"{RELEASE_FILTER_THRESHOLD} for disk, {LG_FILTER_THRESHOLD} for lg, "
                              f"{LG_ONCE_FILTER_THRESHOLD} for lg-once, "
+                             f"{LG_SMALL_FILTER_THRESHOLD} for lg-small, "
+                             f"{LG_SMALL_DENSE_FILTER_THRESHOLD} for lg-small-dense, "
                              f"{XFEAT_FILTER_THRESHOLD} for xfeat)")
     parser.add_argument("--revision", default=None, help="model revision recorded on export")
     args = parser.parse_args(argv)
