@@ -88,3 +88,28 @@ def test_model_overrides_give_each_swept_model_its_own_size(compose_cfg):
     assert lightglue.model.matcher_conf.num_heads == 2
     mnn = compose_cfg(["experiment=zoo_street_small", "model=mnn"])
     assert apply_model_overrides(mnn) is mnn  # no entry: unchanged
+
+
+def test_small_distillation_stages_change_what_they_say(compose_cfg):
+    """The three stages of train_release.py --recipe lg-small-dense: LighterGlue's transformer
+    with a new DISK input projection and a teacher throughout; stage 2 dense self attention and
+    a photograph batch after every street batch; stage 3 photographs at 2048 keypoints while
+    the streets stay at 512 (the two inner datamodules keep their own features)."""
+    sparse, dense, dense2048 = (
+        compose_cfg([f"experiment={name}"]) for name in
+        ("distill_lg_small_street_mixed", "distill_lg_small_dense_street_mixed",
+         "distill_lg_small_dense2048_street_mixed"))
+    for cfg in (sparse, dense, dense2048):
+        conf = cfg.model.matcher_conf
+        assert (conf.weights, conf.new_input_projection, conf.cross_graph) == ("xfeat", True, "once")
+        assert cfg.model.teacher == "dynamicglue-lg-disk" and cfg.data.descriptor_dim == 128
+        assert cfg.data.primary.features.max_keypoints == 512
+    assert sparse.model.matcher_conf.self_graph == "knn_anchors"
+    assert dense.model.matcher_conf.self_graph == dense2048.model.matcher_conf.self_graph == "dense"
+    assert (sparse.data.secondary_every, dense.data.secondary_every,
+            dense2048.data.secondary_every) == (4, 1, 2)
+    assert sparse.data.secondary.features.max_keypoints == 512
+    assert dense.data.secondary.features.max_keypoints == 512
+    assert dense2048.data.secondary.features.max_keypoints == 2048
+    assert dense2048.data.secondary.features.name == "disk"
+    assert dense2048.hydra.run.dir.endswith("lg_small_dense2048_distill")
