@@ -67,7 +67,10 @@ def build_matcher(name: str, sift_matcher: str | None) -> tuple[Callable[[dict],
             return load_matcher(sift_matcher), sift_matcher
         torch.manual_seed(0)
         return load_matcher("dynamicglue", **DYNAMICGLUE_CPU), "random (model=dynamicglue_cpu)"
-    return load_matcher(name), name
+    from equal_time import matcher_spec
+
+    zoo_name, arguments = matcher_spec(name)  # "name@key=value+key=value"
+    return load_matcher(zoo_name, **arguments), name
 
 
 def kornia_runner(weights: str, variant: str) -> Callable[[dict], dict]:
@@ -222,7 +225,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--pairs", nargs="+", default=["easy", "viewpoint"],
                         choices=["easy", "viewpoint"])
     parser.add_argument("--pipelines", nargs="+", default=None,
-                        help="features+matcher entries, e.g. xfeat+lighterglue-xfeat; the "
+                        help="features+matcher entries, e.g. xfeat+lighterglue-xfeat or "
+                             "xfeat+dynamicglue-xfeat@cross_graph=once+depth_confidence=0.95 "
+                             "(inference arguments as bench/equal_time.py); the "
                              "matcher a zoo name or a checkpoint / exported folder (default: "
                              "all of PIPELINES)")
     parser.add_argument("--no-reference", action="store_true",
@@ -248,7 +253,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
             pipelines.append((features, matcher))
     known = set(list_matchers()) | {"dynamicglue_cpu"}
     # a matcher is a zoo name or a checkpoint / exported folder (dg_plugin.load_matcher)
-    missing = [p for p in pipelines if p[1] not in known and not Path(p[1]).exists()]
+    missing = [p for p in pipelines if p[1].partition("@")[0] not in known
+               and not Path(p[1].partition("@")[0]).exists()]
     for features, matcher in missing:
         print(f"end_to_end.py: the zoo has no {matcher}; {features} + {matcher} skipped",
               flush=True)
