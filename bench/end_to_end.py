@@ -253,8 +253,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
             pipelines.append((features, matcher))
     known = set(list_matchers()) | {"dynamicglue_cpu"}
     # a matcher is a zoo name or a checkpoint / exported folder (dg_plugin.load_matcher)
-    missing = [p for p in pipelines if p[1].partition("@")[0] not in known
-               and not Path(p[1].partition("@")[0]).exists()]
+    missing = [p for p in pipelines if (name := p[1].partition("@")[0]) not in known
+               and not Path(name).exists()]
     for features, matcher in missing:
         print(f"end_to_end.py: the zoo has no {matcher}; {features} + {matcher} skipped",
               flush=True)

@@ -7,20 +7,15 @@
 #   python train.py experiment=distill_lg_small_dense2048_street_mixed init_from=<stage 2 best>
 defaults:
   - distill_lg_small_dense_street_mixed
+  - /features@data.secondary.features: disk  # its own copy of the extractor config
 
 tags: [distill, disk, lg, small, cross-once, dense-self, street, mixed, photos-2048]
 
 data:
   secondary_every: 2
   secondary:
-    features:                     # conf/features/disk.yaml at 2048 keypoints
-      name: disk
+    features:
       max_keypoints: 2048
-      detection_threshold: 0.0
-      nms_window: 5
-      resize: null
-      device: cpu
-      descriptor_dim: 128
 
 trainer:
   max_steps: 300

@@ -434,41 +434,34 @@ class DynamicGlueLG(LightGlue):
         if not moving_loss_weight > 0:
             raise ValueError(f"moving_loss_weight must be > 0, got {moving_loss_weight}")
         shipped = weights if weights in SHIPPED else None
-        if shipped is not None:
-            base_name, own_input = shipped_base(shipped)
-            base = pretrained_config(base_name)
-            for field in ARCHITECTURE_FIELDS[1:] if own_input else ARCHITECTURE_FIELDS:
-                lightglue.setdefault(field, getattr(base, field))
-            new_input_projection = False  # the shipped weights hold their input projection
+        # the authors' weights whose architecture is kept, and whether the input projection
+        # is the model's own (then input_dim may differ from theirs)
+        base_name, own_input = shipped_base(shipped) if shipped else (None, False)
         transferred = None
-        if new_input_projection:
-            if weights is None or shipped is not None:
+        if new_input_projection and shipped is None:
+            if weights is None:
                 raise ValueError("new_input_projection needs the authors' weights (weights="
                                  f"'disk', 'aliked' or 'xfeat'), got weights={weights!r}")
             if lightglue.get("input_dim") is None:
                 raise ValueError("new_input_projection needs input_dim, the size of the new "
                                  "descriptors")
-            base = pretrained_config(weights)
-            for field in ARCHITECTURE_FIELDS[1:]:  # all but input_dim
-                lightglue.setdefault(field, getattr(base, field))
+            base_name, own_input, transferred = weights, True, weights
             for key in ("filter_threshold", "depth_confidence", "width_confidence"):
-                if lightglue.get(key) is None:
-                    lightglue[key] = getattr(base, key)
-            transferred, weights = weights, None
-        super().__init__(weights=None if shipped else weights, **lightglue)
+                if lightglue.get(key) is None:  # the authors' inference settings
+                    lightglue[key] = getattr(pretrained_config(weights), key)
+        if base_name is not None:
+            base = pretrained_config(base_name)
+            for field in ARCHITECTURE_FIELDS[1:] if own_input else ARCHITECTURE_FIELDS:
+                lightglue.setdefault(field, getattr(base, field))
+        super().__init__(weights=None if shipped or transferred else weights, **lightglue)
         if transferred is not None:
             from dg_plugin.models.lightglue import load_pretrained_state_dict
 
-            state_dict = {key: value for key, value in
-                          load_pretrained_state_dict(transferred).items()
-                          if not key.startswith("input_projection.")}
-            missing, unexpected = self.load_state_dict(state_dict, strict=False)
-            left = [key for key in missing if not key.startswith("input_projection.")]
-            if left or unexpected:
-                raise RuntimeError(f"the {transferred!r} weights do not fit the model: missing "
-                                   f"{left}, unexpected {list(unexpected)}")
-            weights = transferred
-        self.new_input_projection = bool(new_input_projection)
+            # theirs for every tensor but the input projection, which stays as initialised
+            state_dict = load_pretrained_state_dict(transferred)
+            state_dict.update((key, value) for key, value in self.state_dict().items()
+                              if key.startswith("input_projection."))
+            self.load_state_dict(state_dict, strict=True)
         if depth is not None:
             if not 1 <= depth <= self.n_layers:
                 raise ValueError(f"depth must be between 1 and n_layers={self.n_layers} (the "
