@@ -4,6 +4,7 @@ from pathlib import Path
 
 import hydra
 import pytest
+import torch
 
 from dg_plugin import registry
 from dg_plugin.lit_module import MatcherModule
@@ -91,15 +92,17 @@ def test_model_overrides_give_each_swept_model_its_own_size(compose_cfg):
 
 
 def test_small_distillation_stages_change_what_they_say(compose_cfg):
-    """The three stages of train_release.py --recipe lg-small-dense: LighterGlue's transformer
+    """The four stages of train_release.py --recipe lg-small-dense: LighterGlue's transformer
     with a new DISK input projection and a teacher throughout; stage 2 dense self attention and
     a photograph batch after every street batch; stage 3 photographs at 2048 keypoints while
-    the streets stay at 512 (the two inner datamodules keep their own features)."""
-    sparse, dense, dense2048 = (
+    the streets stay at 512 (the two inner datamodules keep their own features); stage 4 a
+    2048-keypoint photograph batch after every street batch from twice the pairs, with a
+    learning rate that a cosine takes from 1e-4 to zero over the stage's steps."""
+    sparse, dense, dense2048, photos2048 = (
         compose_cfg([f"experiment={name}"]) for name in
         ("distill_lg_small_street_mixed", "distill_lg_small_dense_street_mixed",
-         "distill_lg_small_dense2048_street_mixed"))
-    for cfg in (sparse, dense, dense2048):
+         "distill_lg_small_dense2048_street_mixed", "distill_lg_small_photos2048_street_mixed"))
+    for cfg in (sparse, dense, dense2048, photos2048):
         conf = cfg.model.matcher_conf
         assert (conf.weights, conf.new_input_projection, conf.cross_graph) == ("xfeat", True, "once")
         assert cfg.model.teacher == "dynamicglue-lg-disk" and cfg.data.descriptor_dim == 128
@@ -113,3 +116,21 @@ def test_small_distillation_stages_change_what_they_say(compose_cfg):
     assert dense2048.data.secondary.features.max_keypoints == 2048
     assert dense2048.data.secondary.features.name == "disk"
     assert dense2048.hydra.run.dir.endswith("lg_small_dense2048_distill")
+    assert photos2048.model.matcher_conf.self_graph == "dense"
+    assert photos2048.data.secondary_every == 1
+    assert photos2048.data.secondary.features.max_keypoints == 2048
+    assert photos2048.data.secondary.num_train_pairs == 2 * dense2048.data.secondary.num_train_pairs
+    assert photos2048.hydra.run.dir.endswith("lg_small_photos2048_distill")
+    # The schedule, stepped per optimiser step as the LightningModule configures it.
+    assert photos2048.model.scheduler_interval == "step"
+    steps = photos2048.trainer.max_steps
+    optimizer = hydra.utils.instantiate(photos2048.model.optimizer)([torch.zeros(1, requires_grad=True)])
+    scheduler = hydra.utils.instantiate(photos2048.model.scheduler)(optimizer)
+    lrs = []
+    for _ in range(steps):
+        lrs.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        scheduler.step()
+    assert lrs[0] == pytest.approx(1e-4)
+    assert lrs[steps // 2] == pytest.approx(0.5e-4, rel=1e-6)  # cos(pi / 2) = 0: half way
+    assert lrs[-1] < 1e-8 and all(a >= b for a, b in zip(lrs, lrs[1:]))
