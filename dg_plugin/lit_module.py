@@ -55,6 +55,11 @@ class MatcherModule(LightningModule):
         distill_weight: weight of the distillation term (with a teacher).
         label_weight: weight of the matcher's own loss against the labels; 0 with a teacher
             learns from the teacher alone (pairs without labels).
+        teacher_refuses_moving: send the keypoints that a batch labels moving (``moving0/1``)
+            to the teacher's dustbin before distilling (:func:`dg_plugin.losses.
+            refuse_moving`): a teacher that matches moving objects (LighterGlue) then teaches
+            only its static matches. Batches without moving labels (photographs) are distilled
+            as they are.
 
     ``validation_step`` and ``test_step`` return ``{"pred", "batch", "matcher_seconds"}`` for the
     metric callbacks; ``matcher_seconds`` is the wall-clock time of the matcher's forward pass on
@@ -66,7 +71,8 @@ class MatcherModule(LightningModule):
                  optimizer: Callable[..., torch.optim.Optimizer] | None = None,
                  scheduler: Callable[..., Any] | None = None,
                  scheduler_interval: str = "epoch", teacher: str | None = None,
-                 distill_weight: float = 1.0, label_weight: float = 1.0) -> None:
+                 distill_weight: float = 1.0, label_weight: float = 1.0,
+                 teacher_refuses_moving: bool = False) -> None:
         super().__init__()
         matcher_conf = dict(_plain(matcher_conf) or {})
         for name, value in (("distill_weight", distill_weight), ("label_weight", label_weight)):
@@ -74,10 +80,13 @@ class MatcherModule(LightningModule):
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if teacher is None and label_weight == 0:
             raise ValueError("label_weight=0 leaves nothing to learn without a teacher")
+        if teacher is None and teacher_refuses_moving:
+            raise ValueError("teacher_refuses_moving needs a teacher: set teacher")
         self.save_hyperparameters({"matcher": matcher, "matcher_conf": matcher_conf,
                                    "scheduler_interval": scheduler_interval,
                                    "teacher": teacher, "distill_weight": distill_weight,
-                                   "label_weight": label_weight})
+                                   "label_weight": label_weight,
+                                   "teacher_refuses_moving": teacher_refuses_moving})
         self.matcher = get_matcher(matcher, **matcher_conf)
         # a plain attribute, not a submodule: not trained, not in the checkpoint's state_dict
         teacher_module = None
@@ -103,11 +112,15 @@ class MatcherModule(LightningModule):
     def _distillation(self, pred: dict[str, Any], batch: dict[str, Any]
                       ) -> tuple[Tensor, dict[str, Tensor]]:
         """The teacher's assignments on the batch and :func:`distillation_loss` against them."""
-        from dg_plugin.losses import distillation_loss
+        from dg_plugin.losses import distillation_loss, refuse_moving
 
         with torch.no_grad():
-            target = self._teacher.to(self.device).eval().matcher(batch)
-        return distillation_loss(pred["log_assignment"], target["log_assignment"])
+            target = self._teacher.to(self.device).eval().matcher(batch)["log_assignment"]
+        if self.hparams.teacher_refuses_moving and batch.get("moving0") is not None \
+                and batch.get("moving1") is not None:
+            target = refuse_moving(target, batch["moving0"], batch["moving1"], batch["ptr0"],
+                                   batch["ptr1"])
+        return distillation_loss(pred["log_assignment"], target)
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor | None:
         pred = self.matcher(batch)

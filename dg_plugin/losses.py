@@ -165,6 +165,43 @@ def token_confidence_loss(confidences: list[Tensor], agreements: list[Tensor]) -
     return torch.nn.functional.binary_cross_entropy(value.clamp(1e-6, 1 - 1e-6), target)
 
 
+def refuse_moving(teacher: list[Tensor], moving0: Tensor, moving1: Tensor, ptr0: Tensor,
+                  ptr1: Tensor) -> list[Tensor]:
+    """A teacher's log assignments with every keypoint labelled moving sent to its dustbin.
+
+    For distilling a teacher that matches moving objects (a matcher trained on static scenes)
+    on pairs whose labels say where they are: a moving keypoint's row (or column) of the
+    ``(N, M)`` block becomes ``-inf`` (probability 0, so :func:`distillation_loss` ignores
+    it) and its dustbin entry ``0`` (probability 1); its partners keep the rest of their row.
+    Everything else is the teacher's.
+
+    Args:
+        teacher: B tensors ``(N_b + 1, M_b + 1)``, the teacher's log assignment.
+        moving0, moving1: ``(N_total,)`` / ``(M_total,)`` bool, the batch's moving labels.
+        ptr0, ptr1: ``(B + 1,)`` offsets of each pair's keypoints in the batch.
+
+    Raises:
+        ValueError: the labels do not cover the batch's keypoints (names the side).
+    """
+    for side, flags, ptr in (("moving0", moving0, ptr0), ("moving1", moving1, ptr1)):
+        if flags.dim() != 1 or flags.shape[0] != int(ptr[-1]) or len(ptr) != len(teacher) + 1:
+            raise ValueError(f"{side} must have one flag per keypoint of the batch's "
+                             f"{len(teacher)} pairs ({int(ptr[-1])}), got shape "
+                             f"{tuple(flags.shape)}")
+    out = []
+    for b, log_t in enumerate(teacher):
+        rows = moving0[int(ptr0[b]):int(ptr0[b + 1])].to(log_t.device).bool()
+        cols = moving1[int(ptr1[b]):int(ptr1[b + 1])].to(log_t.device).bool()
+        log_t = log_t.clone()
+        block = log_t[:-1, :-1]
+        block[rows] = float("-inf")
+        block[:, cols] = float("-inf")
+        log_t[:-1, -1][rows] = 0.0
+        log_t[-1, :-1][cols] = 0.0
+        out.append(log_t)
+    return out
+
+
 def distillation_loss(student: list[Tensor], teacher: list[Tensor]
                       ) -> tuple[Tensor, dict[str, Tensor]]:
     """:func:`nll_loss` with a teacher's soft assignment in place of the labels.
