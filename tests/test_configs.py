@@ -134,3 +134,20 @@ def test_small_distillation_stages_change_what_they_say(compose_cfg):
     assert lrs[0] == pytest.approx(1e-4)
     assert lrs[steps // 2] == pytest.approx(0.5e-4, rel=1e-6)  # cos(pi / 2) = 0: half way
     assert lrs[-1] < 1e-8 and all(a >= b for a, b in zip(lrs, lrs[1:]))
+
+
+def test_xfeat_distillation_recipe_refuses_moving_with_the_authors_teacher(compose_cfg):
+    """The XFeat candidate: the authors' LighterGlue as both the start and the teacher, the
+    street's moving keypoints sent to the teacher's dustbin, XFeat at 512 keypoints on the
+    streets and at 2048 on the photographs, the cross graph once and dense self attention."""
+    cfg = compose_cfg(["experiment=distill_xfeat_street_mixed"])
+    conf = cfg.model.matcher_conf
+    assert (conf.weights, conf.self_graph, conf.cross_graph) == ("xfeat", "dense", "once")
+    assert conf.depth_confidence == 0.95
+    assert cfg.model.teacher == "lighterglue-xfeat" and cfg.model.teacher_refuses_moving
+    assert cfg.data.primary.features.name == cfg.data.secondary.features.name == "xfeat"
+    assert cfg.data.primary.features.max_keypoints == 512
+    assert cfg.data.secondary.features.max_keypoints == 2048
+    assert cfg.data.primary.train_moving == "gt" and cfg.data.descriptor_dim == 64
+    assert cfg.model.scheduler.T_max == cfg.trainer.max_steps
+    assert cfg.hydra.run.dir.endswith("xfeat/distill")
