@@ -60,6 +60,9 @@ class MatcherModule(LightningModule):
             refuse_moving`): a teacher that matches moving objects (LighterGlue) then teaches
             only its static matches. Batches without moving labels (photographs) are distilled
             as they are.
+        distill_moving_batches: False leaves the distillation term out of every batch that
+            carries moving labels (the street scenes): the teacher teaches the photographs and
+            the labels alone the streets.
 
     ``validation_step`` and ``test_step`` return ``{"pred", "batch", "matcher_seconds"}`` for the
     metric callbacks; ``matcher_seconds`` is the wall-clock time of the matcher's forward pass on
@@ -72,7 +75,8 @@ class MatcherModule(LightningModule):
                  scheduler: Callable[..., Any] | None = None,
                  scheduler_interval: str = "epoch", teacher: str | None = None,
                  distill_weight: float = 1.0, label_weight: float = 1.0,
-                 teacher_refuses_moving: bool = False) -> None:
+                 teacher_refuses_moving: bool = False,
+                 distill_moving_batches: bool = True) -> None:
         super().__init__()
         matcher_conf = dict(_plain(matcher_conf) or {})
         for name, value in (("distill_weight", distill_weight), ("label_weight", label_weight)):
@@ -80,13 +84,15 @@ class MatcherModule(LightningModule):
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if teacher is None and label_weight == 0:
             raise ValueError("label_weight=0 leaves nothing to learn without a teacher")
-        if teacher is None and teacher_refuses_moving:
-            raise ValueError("teacher_refuses_moving needs a teacher: set teacher")
+        if teacher is None and (teacher_refuses_moving or not distill_moving_batches):
+            raise ValueError("teacher_refuses_moving and distill_moving_batches=False need a "
+                             "teacher: set teacher")
         self.save_hyperparameters({"matcher": matcher, "matcher_conf": matcher_conf,
                                    "scheduler_interval": scheduler_interval,
                                    "teacher": teacher, "distill_weight": distill_weight,
                                    "label_weight": label_weight,
-                                   "teacher_refuses_moving": teacher_refuses_moving})
+                                   "teacher_refuses_moving": teacher_refuses_moving,
+                                   "distill_moving_batches": distill_moving_batches})
         self.matcher = get_matcher(matcher, **matcher_conf)
         # a plain attribute, not a submodule: not trained, not in the checkpoint's state_dict
         teacher_module = None
@@ -136,10 +142,15 @@ class MatcherModule(LightningModule):
             loss = label_weight * loss
         else:
             loss, terms = 0.0, {}
-        if self._teacher is not None:
+        moving_labels = batch.get("moving0") is not None and batch.get("moving1") is not None
+        if self._teacher is not None and (self.hparams.distill_moving_batches
+                                          or not moving_labels):
             distill, distill_terms = self._distillation(pred, batch)
             loss = loss + self.hparams.distill_weight * distill
             terms = {**terms, **distill_terms}
+        elif label_weight == 0:
+            raise ValueError("a batch without labels but with moving flags has nothing to learn "
+                             "with distill_moving_batches=False")
         batch_size = int(batch["num_pairs"])
         if not torch.isfinite(loss):
             self.skipped_batches += 1

@@ -92,12 +92,13 @@ def test_model_overrides_give_each_swept_model_its_own_size(compose_cfg):
 
 
 def test_small_distillation_stages_change_what_they_say(compose_cfg):
-    """The four stages of train_release.py --recipe lg-small-dense: LighterGlue's transformer
+    """The three stages of train_release.py --recipe lg-small-dense: LighterGlue's transformer
     with a new DISK input projection and a teacher throughout; stage 2 dense self attention and
     a photograph batch after every street batch; stage 3 photographs at 2048 keypoints while
-    the streets stay at 512 (the two inner datamodules keep their own features); stage 4 a
-    2048-keypoint photograph batch after every street batch from twice the pairs, with a
-    learning rate that a cosine takes from 1e-4 to zero over the stage's steps."""
+    the streets stay at 512 (the two inner datamodules keep their own features). The fourth
+    experiment after them (docs/profile.md): a 2048-keypoint photograph batch after every
+    street batch from twice the pairs, with a learning rate that a cosine takes from 1e-4 to
+    zero over the stage's steps."""
     sparse, dense, dense2048, photos2048 = (
         compose_cfg([f"experiment={name}"]) for name in
         ("distill_lg_small_street_mixed", "distill_lg_small_dense_street_mixed",

@@ -131,8 +131,9 @@ def test_module_refuses_the_moving_keypoints_of_street_batches_only():
     from dg_plugin.lit_module import MatcherModule
 
     conf = {"input_dim": 128, "descriptor_dim": 64, "n_layers": 2}
-    with pytest.raises(ValueError, match="teacher_refuses_moving needs a teacher"):
-        MatcherModule("dynamicglue", conf, teacher_refuses_moving=True)
+    for options in ({"teacher_refuses_moving": True}, {"distill_moving_batches": False}):
+        with pytest.raises(ValueError, match="need a teacher: set teacher"):
+            MatcherModule("dynamicglue", conf, **options)
     points = PointsDataModule(num_train=2, num_val=1, num_test=1, num_points=24,
                               descriptor_dim=128)
     points.setup("fit")
@@ -162,3 +163,20 @@ def test_module_refuses_the_moving_keypoints_of_street_batches_only():
         pred = refusing.matcher(photos)
         torch.testing.assert_close(refusing._distillation(pred, photos)[0],
                                    plain._distillation(pred, photos)[0])
+    # distill_moving_batches=False: the street batch learns from its labels alone, the
+    # photographs from labels plus teacher
+    torch.manual_seed(0)
+    labels_only = MatcherModule("dynamicglue", conf, teacher="dynamicglue-disk",
+                                distill_moving_batches=False)
+    labels_only.log = lambda *args, **kwargs: None
+    street_loss = labels_only.training_step(street, 0)
+    photo_loss = labels_only.training_step(photos, 0)
+    with torch.no_grad():
+        expected_street, _ = labels_only.matcher.loss(labels_only.matcher(street), street)
+        pred = labels_only.matcher(photos)
+        expected_photos = (labels_only.matcher.loss(pred, photos)[0]
+                           + labels_only._distillation(pred, photos)[0])
+    torch.testing.assert_close(street_loss.detach(), expected_street)
+    torch.testing.assert_close(photo_loss.detach(), expected_photos)
+    with pytest.raises(ValueError, match="nothing to learn"):
+        labels_only.training_step({**street, "labeled": False}, 0)

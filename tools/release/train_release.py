@@ -24,13 +24,11 @@ folder changes only by ``tools/release/promote.py --source``).
 ``--recipe lg-small`` distils ``dynamicglue-lg-disk`` into the authors' LighterGlue
 transformer (6 layers, 96-d) with a new input projection for DISK, the cross graph once and
 the sparse self graph (``distill_lg_small_street_mixed``, run folder
-``logs/release/disk/lg_small_distill``); ``--recipe lg-small-dense`` adds three stages, each
+``logs/release/disk/lg_small_distill``); ``--recipe lg-small-dense`` adds two stages, each
 from the best checkpoint of the one before: dense self attention and twice the photographs
 (``distill_lg_small_dense_street_mixed``, ``logs/release/disk/lg_small_dense_distill``), then
 the photographs at 2048 keypoints (``distill_lg_small_dense2048_street_mixed``,
-``logs/release/disk/lg_small_dense2048_distill``), then twice as many of them, from twice the
-pairs, under a cosine learning-rate decay (``distill_lg_small_photos2048_street_mixed``,
-``logs/release/disk/lg_small_photos2048_distill``). Both export in float32 to
+``logs/release/disk/lg_small_dense2048_distill``). Both export in float32 to
 ``logs/release/dynamicglue-lg-disk/export-small`` / ``export-small-dense``.
 ``--recipe xfeat`` (docs/models/dynamicglue-xfeat.md) is the same stage on XFeat keypoints from
 the authors' LighterGlue (``release_xfeat_street_mixed``, run folder
@@ -92,8 +90,7 @@ LG_SMALL_STAGES = (("lg_small_distill", "distill_lg_small_street_mixed"),)
 LG_SMALL_OUT = ROOT / "logs" / "release" / "dynamicglue-lg-disk" / "export-small"
 LG_SMALL_DENSE_STAGES = (*LG_SMALL_STAGES,
                          ("lg_small_dense_distill", "distill_lg_small_dense_street_mixed"),
-                         ("lg_small_dense2048_distill", "distill_lg_small_dense2048_street_mixed"),
-                         ("lg_small_photos2048_distill", "distill_lg_small_photos2048_street_mixed"))
+                         ("lg_small_dense2048_distill", "distill_lg_small_dense2048_street_mixed"))
 LG_SMALL_DENSE_OUT = ROOT / "logs" / "release" / "dynamicglue-lg-disk" / "export-small-dense"
 # Their operating points by the rule of the lg recipe on validation (docs/profile.md).
 LG_SMALL_FILTER_THRESHOLD = 0.3
