@@ -152,3 +152,16 @@ def test_xfeat_distillation_recipe_refuses_moving_with_the_authors_teacher(compo
     assert cfg.data.primary.train_moving == "gt" and cfg.data.descriptor_dim == 64
     assert cfg.model.scheduler.T_max == cfg.trainer.max_steps
     assert cfg.hydra.run.dir.endswith("xfeat/distill")
+    # stage 2: the street batches from their labels alone, half the learning rate
+    labels = compose_cfg(["experiment=distill_xfeat_street_labels"])
+    assert labels.model.distill_moving_batches is False
+    assert labels.model.optimizer.lr == cfg.model.optimizer.lr / 2
+    assert labels.model.teacher == cfg.model.teacher and labels.model.teacher_refuses_moving
+    assert labels.hydra.run.dir.endswith("xfeat/distill_street_labels")
+    # the sparse self graph variant: nothing else changes but the schedule's length
+    sparse = compose_cfg(["experiment=distill_xfeat_sparse_street_mixed"])
+    assert sparse.model.matcher_conf.self_graph == "knn_anchors"
+    assert sparse.model.matcher_conf.cross_graph == "once"
+    assert sparse.model.scheduler.T_max == sparse.trainer.max_steps == 300
+    assert sparse.data.secondary.features.max_keypoints == 2048
+    assert sparse.hydra.run.dir.endswith("xfeat/distill_sparse")
