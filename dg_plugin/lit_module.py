@@ -24,6 +24,12 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def has_moving_labels(batch: dict[str, Any]) -> bool:
+    """Whether the batch says which keypoints moved (``moving0`` and ``moving1``: the street
+    scenes; photographs carry none)."""
+    return batch.get("moving0") is not None and batch.get("moving1") is not None
+
+
 def batch_labeled(batch: dict[str, Any]) -> bool:
     """Whether the batch's pairs carry labels to learn from: False where every pair is marked
     ``labeled = False`` (:class:`datamodules.mixed.WithoutLabels`); a batch mixing both is
@@ -122,8 +128,7 @@ class MatcherModule(LightningModule):
 
         with torch.no_grad():
             target = self._teacher.to(self.device).eval().matcher(batch)["log_assignment"]
-        if self.hparams.teacher_refuses_moving and batch.get("moving0") is not None \
-                and batch.get("moving1") is not None:
+        if self.hparams.teacher_refuses_moving and has_moving_labels(batch):
             target = refuse_moving(target, batch["moving0"], batch["moving1"], batch["ptr0"],
                                    batch["ptr1"])
         return distillation_loss(pred["log_assignment"], target)
@@ -142,9 +147,8 @@ class MatcherModule(LightningModule):
             loss = label_weight * loss
         else:
             loss, terms = 0.0, {}
-        moving_labels = batch.get("moving0") is not None and batch.get("moving1") is not None
         if self._teacher is not None and (self.hparams.distill_moving_batches
-                                          or not moving_labels):
+                                          or not has_moving_labels(batch)):
             distill, distill_terms = self._distillation(pred, batch)
             loss = loss + self.hparams.distill_weight * distill
             terms = {**terms, **distill_terms}

@@ -446,13 +446,14 @@ class DynamicGlueLG(LightGlue):
                 raise ValueError("new_input_projection needs input_dim, the size of the new "
                                  "descriptors")
             base_name, own_input, transferred = weights, True, weights
-            for key in ("filter_threshold", "depth_confidence", "width_confidence"):
-                if lightglue.get(key) is None:  # the authors' inference settings
-                    lightglue[key] = getattr(pretrained_config(weights), key)
         if base_name is not None:
             base = pretrained_config(base_name)
             for field in ARCHITECTURE_FIELDS[1:] if own_input else ARCHITECTURE_FIELDS:
                 lightglue.setdefault(field, getattr(base, field))
+            if transferred is not None:
+                for key in ("filter_threshold", "depth_confidence", "width_confidence"):
+                    if lightglue.get(key) is None:  # the authors' inference settings
+                        lightglue[key] = getattr(base, key)
         super().__init__(weights=None if shipped or transferred else weights, **lightglue)
         if transferred is not None:
             from dg_plugin.models.lightglue import load_pretrained_state_dict
