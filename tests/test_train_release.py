@@ -89,3 +89,23 @@ def test_release_threshold_is_the_same_in_the_tool_the_weights_and_the_model_con
     model_conf = OmegaConf.load(tool.ROOT / "conf" / "model" / "dynamicglue_disk.yaml")
     assert shipped_conf("disk")["filter_threshold"] == tool.RELEASE_FILTER_THRESHOLD
     assert model_conf.matcher_conf.filter_threshold == tool.RELEASE_FILTER_THRESHOLD
+
+
+def test_lg_export_builds_the_cross_graph_once(tool, tmp_path):
+    """The lg stage trains the cross graph per layer; its export (dynamicglue-lg-disk v3) stores
+    the graph built once, at the recipe's threshold, and loads so."""
+    from dg_plugin import load_matcher
+    from dg_plugin.export import export_matcher
+
+    trained = export_matcher(load_matcher("dynamicglue_lg", weights="disk", input_dim=128),
+                             tmp_path / "trained")     # a stand-in for the stage's checkpoint
+    assert load_matcher(trained).matcher.cross_graph == "per_layer"
+    stage = tool.stage_dir(tmp_path, tool.LG_STAGES[0][0])
+    stage.mkdir(parents=True)
+    (stage / "done.json").write_text(json.dumps({"best_checkpoint": str(trained)}))
+    out = tmp_path / "exported"
+    tool.main(["--recipe", "lg", "--log-dir", str(tmp_path), "--out", str(out)])
+    conf = json.loads((out / "config.json").read_text())["matcher_conf"]
+    assert conf["cross_graph"] == "once"
+    assert conf["filter_threshold"] == tool.LG_FILTER_THRESHOLD
+    assert load_matcher(out).matcher.cross_graph == "once"
