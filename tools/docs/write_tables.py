@@ -178,10 +178,10 @@ def ranks(settings: dict[str, dict[str, dict[str, float]]], setting: str, grade:
 MODEL_NAMES = {"mnn": "MNN", "lightglue_pretrained": "LightGlue (authors' DISK weights)",
                "lighterglue_pretrained": "LighterGlue (authors' XFeat weights)",
                "dynamicglue_disk": "`dynamicglue-disk` v4", "dynamicglue_lg_disk":
-               "`dynamicglue-lg-disk` v2", "dynamicglue_xfeat": "`dynamicglue-xfeat` v1",
+               "`dynamicglue-lg-disk` v3", "dynamicglue_xfeat": "`dynamicglue-xfeat` v1",
                "kornia-lightglue-disk": "LightGlue (kornia, authors' DISK weights, adaptive)",
                "dynamicglue-disk": "`dynamicglue-disk` v4",
-               "dynamicglue-lg-disk": "`dynamicglue-lg-disk` v2"}
+               "dynamicglue-lg-disk": "`dynamicglue-lg-disk` v3"}
 
 
 def which_model(results: Results, page: Path) -> list[str]:
@@ -247,6 +247,7 @@ def results_disk(results: Results, page: Path) -> list[str]:
     disk, stages = results["disk_gates.json"], results["disk_stages.json"]
     et = equal_time(results)
     vo = vo_settings(disk["vo"])[disk["vo"]["default_setting"]]
+    lg = model(disk, "dynamicglue_lg_disk")
     entries = [("MNN", model(disk, "mnn"), "mnn", "mnn"),
                ("LightGlue, authors' DISK weights", model(disk, "lightglue_pretrained"),
                 "lightglue_pretrained", "kornia-lightglue-disk"),
@@ -254,7 +255,7 @@ def results_disk(results: Results, page: Path) -> list[str]:
                 "dynamicglue_disk", "dynamicglue-disk"),
                ("`dynamicglue-disk` v4, `filter_threshold=0.1`", model(stages, "stage2@0.1"),
                 None, None),
-               ("`dynamicglue-lg-disk` v2 (shipped, 0.5)", model(disk, "dynamicglue_lg_disk"),
+               (f"`dynamicglue-lg-disk` {lg['revision']} (shipped, 0.5)", lg,
                 "dynamicglue_lg_disk", "dynamicglue-lg-disk")]
     rows = []
     for label, values, vo_key, et_key in entries:
@@ -684,7 +685,7 @@ TABLES: dict[str, Callable[[Results, Path], list[str]]] = {
                                   "lightglue_pretrained", "mnn", "dynamicglue_disk"],
         "dynamicglue_lg_disk"),
     "lg-disk-gates": lambda r, p: gates(r, p, "disk_gates.json", "dynamicglue_lg_disk",
-                                        "v2 (0.5)"),
+                                        "v3 (0.5)"),
     "disk-vo": lambda r, p: vo_ranks(r, p, "disk_gates.json", "vo",
                                      ["mnn", "lightglue_pretrained", "dynamicglue_disk",
                                       "dynamicglue_lg_disk"]),
