@@ -62,7 +62,7 @@ release-lg: setup
 release-xfeat: setup
 	$(PY) tools/release/train_release.py --recipe xfeat $(ARGS)
 
-# Move an export into the package: make promote NAME=dynamicglue-lg-disk [ARGS="--revision v3"].
+# Move an export into the package: make promote NAME=dynamicglue-lg-disk [ARGS="--revision v4"].
 promote: setup
 	@test -n "$(NAME)" || { echo "make promote NAME=<model> [ARGS=\"--revision vN --dry-run\"]: NAME is one of dg_plugin/pretrained/*"; exit 2; }
 	$(PY) -m tools.release.promote $(NAME) $(ARGS)

@@ -85,24 +85,24 @@ def test_a_changed_number_reaches_the_readme_and_the_card(write_tables, results_
     results = write_tables.Results(results_copy)
     readme = write_tables.render((ROOT / "README.md").read_text(), ROOT / "README.md", results)
     row = next(line for line in readme.splitlines()
-               if line.startswith("| `dynamicglue-lg-disk` v2 (shipped"))
-    assert "72.95 / 12.34" in row
+               if line.startswith("| `dynamicglue-lg-disk` v3 (shipped"))
+    assert "72.45 / 12.34" in row
     card = ROOT / "docs" / "models" / "dynamicglue-lg-disk.md"
     text = write_tables.render(card.read_text(), card, results)
-    # the gate applies release_gates' rule to the new number: 12.34 < 91.96 - 1
+    # the gate applies release_gates' rule to the new number: 12.34 < 91.97 - 1
     gate = next(line for line in text.splitlines() if line.startswith("| street AUC@20 |"))
-    assert gate == "| street AUC@20 | 12.34 | 91.96 | >= LightGlue - 1 (90.96) | **no** |"
+    assert gate == "| street AUC@20 | 12.34 | 91.97 | >= LightGlue - 1 (90.97) | **no** |"
 
 
 def test_gate_rows_follow_release_gates_rules(write_tables):
-    # dynamicglue-disk v4: M_mov 0.49 <= 0.25 * 2.34 = 0.585 passes; photos 5849 < 0.9 * 9082
+    # dynamicglue-disk v4: M_mov 0.49 <= 0.25 * 2.34 = 0.585 passes; photos 5848 < 0.9 * 9082
     lines = write_tables.gates(write_tables.Results(), ROOT / "docs" / "models" / "x.md",
                                "disk_gates.json", "dynamicglue_disk", "v4")
     rows = {line.split(" | ")[0].lstrip("| "): line for line in lines if line.startswith("| ")}
     assert rows["street M_mov (%)"].endswith("| yes |")
     assert "(8174)" in rows["photos @512 correct matches"]
     assert rows["photos @512 correct matches"].endswith("| **no** |")
-    # VO: medium 0.159 > LightGlue's 0.152 fails, and beats MNN's 0.176
+    # VO: medium 0.161 > LightGlue's 0.144 fails, and beats MNN's 0.176
     assert rows["VO ATE street_medium (m)"].endswith("| **no** |")
     assert rows["VO ATE street_medium (m) vs MNN"].endswith("| yes |")
 
@@ -230,6 +230,6 @@ def test_collect_gates_stores_a_gates_folder_that_the_tables_then_show(
     readme = write_tables.render((ROOT / "README.md").read_text(), ROOT / "README.md",
                                  write_tables.Results(results_copy))
     row = next(line for line in readme.splitlines()
-               if line.startswith("| `dynamicglue-lg-disk` v2 (shipped"))
+               if line.startswith("| `dynamicglue-lg-disk` v3 (shipped"))
     assert "70.00 / 90.12" in row and "| 8800 | 88.00 | 0.300 / 0.200 / 0.100 |" in row
     assert "2027-01-01, package 1.0.0, `python x.py`" in readme  # the caption names the run

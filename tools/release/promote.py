@@ -3,7 +3,7 @@
 ::
 
     make promote NAME=dynamicglue-lg-disk                 # from logs/release/<NAME>/export
-    python -m tools.release.promote dynamicglue-lg-disk [--source DIR] [--revision v3] [--dry-run]
+    python -m tools.release.promote dynamicglue-lg-disk [--source DIR] [--revision v4] [--dry-run]
 
 The release targets (``make release``, ``release-lg``, ``release-xfeat``) export into
 ``logs/release/<NAME>/export`` and never touch ``dg_plugin/pretrained/<NAME>``; this step is
