@@ -108,10 +108,10 @@ def test_gate_rows_follow_release_gates_rules(write_tables):
 
 
 def test_speed_ratios_come_from_the_equal_time_file(write_tables):
-    # LightGlue 83 / 196 / 774 / 2370 ms against dynamicglue-disk 22 / 46 / 102 / 220 ms
+    # LightGlue 119 / 293 / 1058 / 3873 ms against dynamicglue-disk 28 / 61 / 166 / 460 ms
     ratios = write_tables.speed_ratios(write_tables.Results(), "dynamicglue-disk")
-    assert ratios == pytest.approx([83 / 22, 196 / 46, 774 / 102, 2370 / 220])
-    assert write_tables.range_text(ratios) == "3.8-10.8x"
+    assert ratios == pytest.approx([119 / 28, 293 / 61, 1058 / 166, 3873 / 460])
+    assert write_tables.range_text(ratios) == "4.2-8.4x"
 
 
 def test_vio_table_appears_only_with_its_file(write_tables, results_copy):
