@@ -684,8 +684,9 @@ TABLES: dict[str, Callable[[Results, Path], list[str]]] = {
         r, p, "disk_gates.json", ["dynamicglue_lg@stage0", "dynamicglue_lg_disk",
                                   "lightglue_pretrained", "mnn", "dynamicglue_disk"],
         "dynamicglue_lg_disk"),
-    "lg-disk-gates": lambda r, p: gates(r, p, "disk_gates.json", "dynamicglue_lg_disk",
-                                        "v3 (0.5)"),
+    "lg-disk-gates": lambda r, p: gates(
+        r, p, "disk_gates.json", "dynamicglue_lg_disk",
+        f"{model(r['disk_gates.json'], 'dynamicglue_lg_disk')['revision']} (0.5)"),
     "disk-vo": lambda r, p: vo_ranks(r, p, "disk_gates.json", "vo",
                                      ["mnn", "lightglue_pretrained", "dynamicglue_disk",
                                       "dynamicglue_lg_disk"]),

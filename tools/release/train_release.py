@@ -15,7 +15,7 @@ from the authors' LightGlue-DISK weights, with LightGlue's dense self attention 
 DynamicGlue's sparse cross graph, the street scenes with every truly moving keypoint
 non-matchable and one batch of homography photographs after every four street batches; it is
 exported as float16 (for ``dg_plugin/pretrained/dynamicglue-lg-disk``) with the cross graph
-built once from the input descriptors (:data:`LG_EXPORT_SETTINGS`: v3 is v2's weights so).
+built once from the input descriptors (:data:`EXPORT_SETTINGS`: v3 is v2's weights so).
 ``--recipe lg-once`` is the same stage with the cross graph built once from the input
 descriptors, the sparse self graph (20 nearest + 128 anchors) and the first 6 of the 9 layers
 (``release_lg_once_sparse_street_mixed``, run folder
@@ -78,9 +78,6 @@ DEFAULT_OUT = "dynamicglue-disk"
 LG_STAGES = (("lg_street_mixed_dense_self", "release_lg_dense_street_mixed"),)
 LG_OUT = "dynamicglue-lg-disk"
 LG_FILTER_THRESHOLD = 0.5  # chosen on validation (docs/models/dynamicglue-lg-disk.md)
-# v3 runs v2's weights with the cross graph built once from the input descriptors (the stage
-# trains it per layer): it keeps the release gates and saves the per-layer N x M similarity.
-LG_EXPORT_SETTINGS = {"cross_graph": "once"}
 # The speed candidate of dynamicglue-lg-disk: cross graph once, sparse self graph, 6 layers.
 LG_ONCE_STAGES = (("lg_street_mixed_once_sparse6", "release_lg_once_sparse_street_mixed"),)
 # Exported beside the lg recipe's export, so that neither overwrites the other; promote with
@@ -104,8 +101,10 @@ LG_SMALL_DENSE_FILTER_THRESHOLD = 0.1
 XFEAT_STAGES = (("street_mixed", "release_xfeat_street_mixed"),)
 XFEAT_OUT = "dynamicglue-xfeat"
 XFEAT_FILTER_THRESHOLD = 0.12  # chosen on validation (docs/models/dynamicglue-xfeat.md)
-# recipe -> inference settings stored with the export besides filter_threshold
-EXPORT_SETTINGS = {"lg": LG_EXPORT_SETTINGS}
+# recipe -> inference settings stored with the export besides filter_threshold. lg: v3 runs
+# v2's weights with the cross graph built once from the input descriptors (the stage trains it
+# per layer): it keeps the release gates and saves the per-layer N x M similarity.
+EXPORT_SETTINGS = {"lg": {"cross_graph": "once"}}
 # recipe -> (stages, shipped model, run-folder family below logs/release/, threshold, float16)
 RECIPES = {"disk": (STAGES, DEFAULT_OUT, "disk", None, False),
            "lg": (LG_STAGES, LG_OUT, "disk", LG_FILTER_THRESHOLD, True),
