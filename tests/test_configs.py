@@ -165,3 +165,29 @@ def test_xfeat_distillation_recipe_refuses_moving_with_the_authors_teacher(compo
     assert sparse.model.scheduler.T_max == sparse.trainer.max_steps == 300
     assert sparse.data.secondary.features.max_keypoints == 2048
     assert sparse.hydra.run.dir.endswith("xfeat/distill_sparse")
+
+
+def test_xfeat_dense_recipes_learn_from_labels_and_distill_only_photographs(compose_cfg):
+    """The XFeat recipes on the DISK v2 pattern: the authors' LighterGlue as the start, dense
+    self attention, the cross graph once, no teacher; the variant adds LighterGlue as the
+    teacher of the photograph batches alone and weighs the moving keypoints 3x, not 10x."""
+    dense = compose_cfg(["experiment=release_xfeat_dense_street_mixed"])
+    conf = dense.model.matcher_conf
+    assert (conf.weights, conf.self_graph, conf.cross_graph) == ("xfeat", "dense", "once")
+    assert conf.depth_confidence == conf.width_confidence == 0.95
+    assert conf.moving_loss_weight == 10.0
+    assert dense.model.get("teacher") is None
+    assert dense.data.secondary_every == 3 and dense.data.secondary.num_train_pairs == 540
+    assert dense.data.primary.features.max_keypoints == 512
+    assert dense.data.secondary.features.max_keypoints == 2048
+    assert dense.trainer.max_steps == 700
+    assert dense.hydra.run.dir.endswith("xfeat/street_mixed_dense_self")
+    photo = compose_cfg(["experiment=release_xfeat_dense_photo_distill"])
+    assert photo.model.teacher == "lighterglue-xfeat"
+    assert photo.model.distill_moving_batches is False
+    assert photo.model.matcher_conf.moving_loss_weight == 3.0
+    for key in ("weights", "self_graph", "cross_graph", "depth_confidence"):
+        assert photo.model.matcher_conf[key] == conf[key]
+    assert photo.data.secondary.features.max_keypoints == 2048
+    assert photo.trainer.max_steps == dense.trainer.max_steps
+    assert photo.hydra.run.dir.endswith("xfeat/dense_photo_distill")
