@@ -191,3 +191,10 @@ def test_xfeat_dense_recipes_learn_from_labels_and_distill_only_photographs(comp
     assert photo.data.secondary.features.max_keypoints == 2048
     assert photo.trainer.max_steps == dense.trainer.max_steps
     assert photo.hydra.run.dir.endswith("xfeat/dense_photo_distill")
+    # the cosine variant: half the learning rate, decayed to zero over the same 700 steps
+    cosine = compose_cfg(["experiment=release_xfeat_dense_cosine"])
+    assert cosine.model.optimizer.lr == dense.model.optimizer.lr / 2
+    assert cosine.model.scheduler.T_max == cosine.trainer.max_steps == 700
+    assert cosine.model.get("teacher") is None
+    assert cosine.model.matcher_conf.moving_loss_weight == conf.moving_loss_weight
+    assert cosine.hydra.run.dir.endswith("xfeat/dense_cosine")
