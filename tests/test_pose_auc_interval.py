@@ -82,5 +82,7 @@ def test_bad_files_are_named(tool, tmp_path):
         tool.read_pose_errors(_write(tmp_path / "empty.csv", []))
     with pytest.raises(ValueError, match="same pairs"):
         tool.paired_auc_difference([1.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match="at least one of the pairs"):
+        tool.paired_auc_difference([], [])
     with pytest.raises(ValueError, match="threshold"):
         tool.paired_auc_difference([1.0], [1.0], threshold=0)

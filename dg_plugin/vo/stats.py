@@ -20,6 +20,21 @@ from typing import Sequence
 import numpy as np
 
 
+def paired_samples(model: Sequence[float], reference: Sequence[float], unit: str,
+                   what: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(K,)`` float64 arrays of two matchers' values on the same K samples (scenes, pairs),
+    refused with an error that names ``unit`` and ``what`` needs them where the counts differ
+    or there is none."""
+    model = np.asarray(model, np.float64).reshape(-1)
+    reference = np.asarray(reference, np.float64).reshape(-1)
+    if model.shape != reference.shape:
+        raise ValueError(f"model has {model.size} {unit} but reference has {reference.size}; "
+                         f"{what} need the same {unit}")
+    if model.size == 0:
+        raise ValueError(f"{what} need at least one of the {unit}, got none")
+    return model, reference
+
+
 def paired_ratio(model: Sequence[float], reference: Sequence[float], confidence: float = 0.95,
                  resamples: int = 10_000, seed: int = 0) -> dict[str, float | int | str | None]:
     """Mean per-scene ratio ``model / reference`` with a percentile bootstrap interval.
@@ -35,13 +50,7 @@ def paired_ratio(model: Sequence[float], reference: Sequence[float], confidence:
         interval lies below 1), ``"higher"`` (above 1) or ``"undecided"``; with one scene the
         interval is None and the verdict undecided.
     """
-    model = np.asarray(model, np.float64).reshape(-1)
-    reference = np.asarray(reference, np.float64).reshape(-1)
-    if model.shape != reference.shape:
-        raise ValueError(f"model has {model.size} scenes but reference has {reference.size}; "
-                         f"the ratios need the same scenes")
-    if model.size == 0:
-        raise ValueError("paired_ratio needs at least one scene")
+    model, reference = paired_samples(model, reference, "scenes", "the ratios")
     for name, values in (("model", model), ("reference", reference)):
         if not (np.isfinite(values).all() and (values > 0).all()):
             raise ValueError(f"{name} ATEs must be finite and > 0, got {values.tolist()}")

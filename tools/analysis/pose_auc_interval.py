@@ -86,14 +86,9 @@ def paired_auc_difference(model: Sequence[float], reference: Sequence[float],
         difference in [0, 1] units (:func:`dg_plugin.metrics.pose_auc`), the interval's ends.
     """
     from dg_plugin.metrics import pose_auc
+    from dg_plugin.vo.stats import paired_samples
 
-    model = np.asarray(model, np.float64).reshape(-1)
-    reference = np.asarray(reference, np.float64).reshape(-1)
-    if model.shape != reference.shape:
-        raise ValueError(f"model has {model.size} pairs but reference has {reference.size}; "
-                         f"the difference needs the same pairs")
-    if model.size == 0:
-        raise ValueError("paired_auc_difference needs at least one pair")
+    model, reference = paired_samples(model, reference, "pairs", "the AUC differences")
     for name, values in (("model", model), ("reference", reference)):
         if np.isnan(values).any() or (values < 0).any():
             raise ValueError(f"{name} pose errors must be >= 0 degrees or inf, got NaN or a "
