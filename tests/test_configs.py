@@ -198,3 +198,9 @@ def test_xfeat_dense_recipes_learn_from_labels_and_distill_only_photographs(comp
     assert cosine.model.get("teacher") is None
     assert cosine.model.matcher_conf.moving_loss_weight == conf.moving_loss_weight
     assert cosine.hydra.run.dir.endswith("xfeat/dense_cosine")
+    # half the batches photographs: one epoch of 280 + 280 batches, the cosine over it
+    half = compose_cfg(["experiment=release_xfeat_dense_photos_half"])
+    assert half.data.secondary_every == 1
+    assert half.model.scheduler.T_max == half.trainer.max_steps == 560
+    assert half.model.optimizer.lr == cosine.model.optimizer.lr
+    assert half.hydra.run.dir.endswith("xfeat/dense_photos_half")
