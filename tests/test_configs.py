@@ -204,3 +204,14 @@ def test_xfeat_dense_recipes_learn_from_labels_and_distill_only_photographs(comp
     assert half.model.scheduler.T_max == half.trainer.max_steps == 560
     assert half.model.optimizer.lr == cosine.model.optimizer.lr
     assert half.hydra.run.dir.endswith("xfeat/dense_photos_half")
+    # no photograph batches: the street scenes alone, with the mixed recipe's street settings
+    street = compose_cfg(["experiment=release_xfeat_dense_street_only"])
+    assert street.data._target_.endswith("StreetDataModule")
+    for key in ("num_train_sequences", "num_val_sequences", "train_moving", "batch_size"):
+        assert street.data[key] == dense.data.primary[key]
+    assert street.data.moving.epipolar_px == dense.data.primary.moving.epipolar_px
+    for key in ("weights", "self_graph", "cross_graph", "depth_confidence", "width_confidence",
+                "moving_loss_weight"):
+        assert street.model.matcher_conf[key] == conf[key]
+    assert street.data.features.name == "xfeat" and street.data.features.max_keypoints == 512
+    assert street.hydra.run.dir.endswith("xfeat/dense_street_only")
