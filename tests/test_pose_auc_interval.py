@@ -61,6 +61,11 @@ def test_runs_are_paired_by_pair_name(tool, tmp_path):
     (row,) = tool.compare_runs(ref, [run], resamples=100)
     # pair c goes from a failure to 0 degrees: +1/3
     assert row["difference"] == pytest.approx(1 / 3)
+    # the AUC ignores the order, the resamples do not: the same errors in another row order
+    # pair up exactly, so every resample gives zero (row-order pairing would not)
+    shuffled = _write(tmp_path / "shuffled.csv", [("c", 30.0), ("a", 0.0), ("b", 10.0)])
+    (same,) = tool.compare_runs(ref, [shuffled], resamples=100)
+    assert same["difference"] == same["low"] == same["high"] == 0.0
     out = tmp_path / "gap.json"
     tool.main([str(run), "--reference", str(ref), "--resamples", "100", "--out", str(out)])
     assert "+33.33" in out.with_suffix(".md").read_text()

@@ -22,9 +22,12 @@ import numpy as np
 
 def paired_samples(model: Sequence[float], reference: Sequence[float], unit: str,
                    what: str) -> tuple[np.ndarray, np.ndarray]:
-    """``(K,)`` float64 arrays of two matchers' values on the same K samples (scenes, pairs),
-    refused with an error that names ``unit`` and ``what`` needs them where the counts differ
-    or there is none."""
+    """``(K,)`` float64 arrays of two matchers' values on the same K samples (scenes, pairs).
+
+    Raises:
+        ValueError: the counts differ, or there is no sample; the message names ``unit`` (what
+            a sample is) and ``what`` (the statistic that needs them).
+    """
     model = np.asarray(model, np.float64).reshape(-1)
     reference = np.asarray(reference, np.float64).reshape(-1)
     if model.shape != reference.shape:

@@ -116,6 +116,7 @@ def compare_runs(reference: Path, runs: Sequence[Path], threshold: float = 20.0,
     """One :func:`paired_auc_difference` per run against ``reference``, on the pairs of the
     reference. A run that lacks one of them is refused (the pairs are named)."""
     ref = read_pose_errors(reference)
+    pairs = sorted(ref)
     rows = []
     for run in runs:
         errors = read_pose_errors(run)
@@ -123,7 +124,6 @@ def compare_runs(reference: Path, runs: Sequence[Path], threshold: float = 20.0,
         if missing:
             raise ValueError(f"{run} lacks {len(missing)} pair(s) of the reference {reference}, "
                              f"e.g. {missing[0]!r}: compare runs of the same split")
-        pairs = sorted(ref)
         result = paired_auc_difference([errors[p] for p in pairs], [ref[p] for p in pairs],
                                        threshold=threshold, resamples=resamples)
         rows.append({"run": str(run), **result})
