@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import fnmatch
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import torch
 from lightning import LightningModule
@@ -22,6 +23,41 @@ def _plain(value: Any) -> Any:
     if isinstance(value, (DictConfig, ListConfig)):
         return OmegaConf.to_container(value, resolve=True)
     return value
+
+
+def _freeze_patterns(patterns: Any) -> list[str]:
+    """``patterns`` (None, or a list of strings, OmegaConf's included) as a plain list."""
+    patterns = _plain(patterns)
+    if patterns is None:
+        return []
+    if isinstance(patterns, str) or not isinstance(patterns, (list, tuple)) or not all(
+            isinstance(pattern, str) for pattern in patterns):
+        raise TypeError(f"freeze must be a list of parameter name patterns, got {patterns!r}")
+    return list(patterns)
+
+
+def freeze_parameters(module: torch.nn.Module, patterns: Sequence[str]) -> list[str]:
+    """Stop the gradient of every parameter of ``module`` whose name matches one of the
+    ``fnmatch`` ``patterns``; the frozen names, in the module's order.
+
+    Raises:
+        TypeError: ``patterns`` is a single string, or holds something other than strings.
+        ValueError: a pattern names no parameter (``freeze``: the valid names are
+            ``module.named_parameters()``'s).
+    """
+    patterns = _freeze_patterns(patterns)
+    names = [name for name, _ in module.named_parameters()]
+    for pattern in patterns:
+        if not any(fnmatch.fnmatchcase(name, pattern) for name in names):
+            roots = sorted({name.split(".")[0] for name in names})
+            raise ValueError(f"freeze pattern {pattern!r} names no parameter of the matcher; "
+                             f"its parameters start with {roots}")
+    frozen = []
+    for name, parameter in module.named_parameters():
+        if any(fnmatch.fnmatchcase(name, pattern) for pattern in patterns):
+            parameter.requires_grad_(False)
+            frozen.append(name)
+    return frozen
 
 
 def has_moving_labels(batch: dict[str, Any]) -> bool:
@@ -69,6 +105,10 @@ class MatcherModule(LightningModule):
         distill_moving_batches: False leaves the distillation term out of every batch that
             carries moving labels (the street scenes): the teacher teaches the photographs and
             the labels alone the streets.
+        freeze: ``fnmatch`` patterns of the matcher's parameter names (``"layers.*"``,
+            ``"input_projection.*"``) that training leaves as they are (no gradient, not given
+            to the optimizer); each must name at least one parameter. None or empty: every
+            parameter is trained.
 
     ``validation_step`` and ``test_step`` return ``{"pred", "batch", "matcher_seconds"}`` for the
     metric callbacks; ``matcher_seconds`` is the wall-clock time of the matcher's forward pass on
@@ -82,7 +122,8 @@ class MatcherModule(LightningModule):
                  scheduler_interval: str = "epoch", teacher: str | None = None,
                  distill_weight: float = 1.0, label_weight: float = 1.0,
                  teacher_refuses_moving: bool = False,
-                 distill_moving_batches: bool = True) -> None:
+                 distill_moving_batches: bool = True,
+                 freeze: Sequence[str] | None = None) -> None:
         super().__init__()
         matcher_conf = dict(_plain(matcher_conf) or {})
         for name, value in (("distill_weight", distill_weight), ("label_weight", label_weight)):
@@ -98,8 +139,10 @@ class MatcherModule(LightningModule):
                                    "teacher": teacher, "distill_weight": distill_weight,
                                    "label_weight": label_weight,
                                    "teacher_refuses_moving": teacher_refuses_moving,
-                                   "distill_moving_batches": distill_moving_batches})
+                                   "distill_moving_batches": distill_moving_batches,
+                                   "freeze": _freeze_patterns(freeze)})
         self.matcher = get_matcher(matcher, **matcher_conf)
+        freeze_parameters(self.matcher, self.hparams.freeze)
         # a plain attribute, not a submodule: not trained, not in the checkpoint's state_dict
         teacher_module = None
         if teacher is not None:

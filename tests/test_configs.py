@@ -215,3 +215,26 @@ def test_xfeat_dense_recipes_learn_from_labels_and_distill_only_photographs(comp
         assert street.model.matcher_conf[key] == conf[key]
     assert street.data.features.name == "xfeat" and street.data.features.max_keypoints == 512
     assert street.hydra.run.dir.endswith("xfeat/dense_street_only")
+    # the transformer frozen: the patterns name LighterGlue's layers and input, not its heads
+    heads = compose_cfg(["experiment=release_xfeat_dense_heads"])
+    assert list(heads.model.freeze) == ["input_projection.*", "positional_encoding.*", "layers.*"]
+    assert heads.model.optimizer.lr == 5 * dense.model.optimizer.lr
+    assert heads.hydra.run.dir.endswith("xfeat/dense_heads")
+    # the photographs labelled as tightly as the metric scores them; the streets unchanged
+    tight = compose_cfg(["experiment=release_xfeat_dense_tight"])
+    assert tight.data.secondary.match_px == tight.data.secondary.unmatchable_px == 3.0
+    assert dense.data.secondary.unmatchable_px == 5.0
+    assert tight.data.primary.unmatchable_px == dense.data.primary.unmatchable_px
+    assert tight.model.get("freeze") is None and tight.trainer.max_steps == 700
+    assert tight.hydra.run.dir.endswith("xfeat/dense_tight")
+
+
+def test_freeze_patterns_reach_the_module(compose_cfg):
+    """``model.freeze`` from the config freezes exactly the matcher parameters it names."""
+    from hydra.utils import instantiate
+
+    cfg = compose_cfg(["model=dynamicglue_lg", "features=xfeat", "data=street",
+                       "model.matcher_conf.weights=xfeat", "model.freeze=[layers.*]"])
+    module = instantiate(cfg.model)
+    frozen = {n for n, p in module.matcher.named_parameters() if not p.requires_grad}
+    assert frozen == {n for n, _ in module.matcher.named_parameters() if n.startswith("layers.")}

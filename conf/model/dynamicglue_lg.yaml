@@ -27,4 +27,5 @@ optimizer:
   _partial_: true
   lr: 1.0e-4
 scheduler: null
+freeze: null                    # fnmatch patterns of matcher parameters left untrained, e.g. ["layers.*", "input_projection.*"]
 scheduler_interval: epoch
