@@ -19,10 +19,10 @@ from dg_plugin.models import dynamicglue_lg as lg_module
 FIXTURES = Path(__file__).parent / "fixtures" / "release"
 MAX_SIZE_BYTES = 25 * 2**20
 # name -> (fixture, (descriptor_dim, n_layers, input_dim), dtype of the file, the smallest
-# share of stored matches on the stereo geometry). XFeat v1 has 84% there, the authors'
-# LighterGlue 92% on the same keypoints (its lower precision: docs/models/dynamicglue-xfeat.md).
+# share of stored matches on the stereo geometry). XFeat v2 has 91% there (v1 84%), the
+# authors' LighterGlue 92% on the same keypoints.
 MODELS = {"dynamicglue-lg-disk": ("motorcycle_disk_lg.npz", (256, 9, 128), "float16", 0.9),
-          "dynamicglue-xfeat": ("motorcycle_xfeat.npz", (96, 6, 64), "float32", 0.8)}
+          "dynamicglue-xfeat": ("motorcycle_xfeat.npz", (96, 6, 64), "float32", 0.88)}
 
 
 @pytest.fixture(scope="module", params=sorted(MODELS))

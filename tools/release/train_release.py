@@ -31,9 +31,10 @@ from the best checkpoint of the one before: dense self attention and twice the p
 the photographs at 2048 keypoints (``distill_lg_small_dense2048_street_mixed``,
 ``logs/release/disk/lg_small_dense2048_distill``). Both export in float32 to
 ``logs/release/dynamicglue-lg-disk/export-small`` / ``export-small-dense``.
-``--recipe xfeat`` (docs/models/dynamicglue-xfeat.md) is the same stage on XFeat keypoints from
-the authors' LighterGlue (``release_xfeat_street_mixed``, run folder
-``logs/release/xfeat/street_mixed``), exported in float32 (for ``dg_plugin/pretrained/dynamicglue-xfeat``).
+``--recipe xfeat`` (docs/models/dynamicglue-xfeat.md) is one stage on XFeat keypoints from the
+authors' LighterGlue (``release_xfeat_dense_tight_moving3``, run folder
+``logs/release/xfeat/dense_tight_moving3``), exported in float32 at ``filter_threshold=0.3``
+(for ``dg_plugin/pretrained/dynamicglue-xfeat``).
 The rest of this docstring is the ``disk`` recipe.
 
 Stages (``conf/experiment/release_disk_*.yaml``), each in a fixed run folder under
@@ -96,11 +97,12 @@ LG_SMALL_DENSE_OUT = ROOT / "logs" / "release" / "dynamicglue-lg-disk" / "export
 # Their operating points by the rule of the lg recipe on validation (docs/profile.md).
 LG_SMALL_FILTER_THRESHOLD = 0.3
 LG_SMALL_DENSE_FILTER_THRESHOLD = 0.1
-# dynamicglue-xfeat (docs/models/dynamicglue-xfeat.md): the lg stage on XFeat keypoints, from
-# the authors' LighterGlue.
-XFEAT_STAGES = (("street_mixed", "release_xfeat_street_mixed"),)
+# dynamicglue-xfeat (docs/models/dynamicglue-xfeat.md), v2: the authors' LighterGlue with dense
+# self attention and the cross graph once, the photographs labelled at 3 px, moving keypoints 3x.
+XFEAT_STAGES = (("dense_tight_moving3", "release_xfeat_dense_tight_moving3"),)
 XFEAT_OUT = "dynamicglue-xfeat"
-XFEAT_FILTER_THRESHOLD = 0.12  # chosen on validation (docs/models/dynamicglue-xfeat.md)
+# chosen on validation by tools/analysis/gate_threshold.py (docs/models/dynamicglue-xfeat.md)
+XFEAT_FILTER_THRESHOLD = 0.3
 # recipe -> inference settings stored with the export besides filter_threshold. lg: v3 runs
 # v2's weights with the cross graph built once from the input descriptors (the stage trains it
 # per layer): it keeps the release gates and saves the per-layer N x M similarity.
