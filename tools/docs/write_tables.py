@@ -178,7 +178,7 @@ def ranks(settings: dict[str, dict[str, dict[str, float]]], setting: str, grade:
 MODEL_NAMES = {"mnn": "MNN", "lightglue_pretrained": "LightGlue (authors' DISK weights)",
                "lighterglue_pretrained": "LighterGlue (authors' XFeat weights)",
                "dynamicglue_disk": "`dynamicglue-disk` v4", "dynamicglue_lg_disk":
-               "`dynamicglue-lg-disk` v3", "dynamicglue_xfeat": "`dynamicglue-xfeat` v1",
+               "`dynamicglue-lg-disk` v3", "dynamicglue_xfeat": "`dynamicglue-xfeat` v2",
                "kornia-lightglue-disk": "LightGlue (kornia, authors' DISK weights, adaptive)",
                "dynamicglue-disk": "`dynamicglue-disk` v4",
                "dynamicglue-lg-disk": "`dynamicglue-lg-disk` v3"}
@@ -448,8 +448,34 @@ def vo_ranks(results: Results, page: Path, name: str, block: str,
                                       "keyframe rules (`odometry.keyframe_inliers`)")]
 
 
+def gate_thresholds(data: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of a threshold table chosen by the gates' criteria on validation
+    (``tools/analysis/gate_threshold.py``): street and both photograph sizes per threshold."""
+    def photos(p: dict[str, Any]) -> list[str]:
+        return [f"{f0(p['correct@512'])} ({f2(p['P@512'])})",
+                f"{f0(p['correct@2048'])} ({f2(p['P@2048'])})"]
+
+    rows = []
+    for row in data["rows"]:
+        value = f"{row['threshold']:g}"
+        rows.append([f"**{value}**" if row["threshold"] == data["shipped"] else value,
+                     f2(row["AUC@5"]), f2(row["AUC@20"]), f2(row["P"]), f2(row["M_mov"]),
+                     f2(row["K_mov"]), *photos(row["photos"]), f"{row['criteria']} of 8",
+                     ", ".join(row["not_met"]) or "-"])
+    b = data["baseline"]
+    rows.append([b["label"], f2(b["AUC@5"]), f2(b["AUC@20"]), f2(b["P"]), f2(b["M_mov"]),
+                 f2(b["K_mov"]), *photos(b["photos"]), "", ""])
+    return (["threshold", "street AUC@5", "AUC@20", "P", "M_mov", "K_mov",
+             "photos 512: correct (P)", "photos 2048: correct (P)", "criteria met", "not met"],
+            rows)
+
+
 def thresholds(results: Results, page: Path, name: str) -> list[str]:
     data = results[name]
+    if any("criteria" in row for row in data["rows"]):
+        header, rows = gate_thresholds(data)
+        lines = table(header, rows, "r" * (len(header) - 1) + "l")
+        return lines + ["", caption(page, name, data, extra=f"Rule: {data['rule']}.")]
     rows = []
     photos = any(row.get("photos") for row in data["rows"])
     for row in data["rows"]:
@@ -696,7 +722,7 @@ TABLES: dict[str, Callable[[Results, Path], list[str]]] = {
     "xfeat-evaluation": lambda r, p: evaluation(
         r, p, "xfeat_gates.json", ["dynamicglue_lg@stage0", "dynamicglue_xfeat",
                                    "lighterglue_pretrained", "mnn"], "dynamicglue_xfeat"),
-    "xfeat-gates": lambda r, p: gates(r, p, "xfeat_gates.json", "dynamicglue_xfeat", "v1 (0.12)"),
+    "xfeat-gates": lambda r, p: gates(r, p, "xfeat_gates.json", "dynamicglue_xfeat", "v2 (0.3)"),
     "xfeat-vo": lambda r, p: vo_ranks(r, p, "xfeat_gates.json", "vo6",
                                       ["mnn", "lighterglue_pretrained", "dynamicglue_xfeat"]),
     "xfeat-speed": xfeat_speed,
