@@ -284,7 +284,7 @@ def results_disk(results: Results, page: Path) -> list[str]:
 def results_xfeat(results: Results, page: Path) -> list[str]:
     xfeat = results["xfeat_gates.json"]
     e2e = e2e_rows(results)
-    vo = vo_settings(xfeat["vo6"])[xfeat["vo6"]["default_setting"]]
+    vo = vo_settings(xfeat["vo"])[xfeat["vo"]["default_setting"]]
     rows = []
     for key, matcher in (("mnn", None), ("lighterglue_pretrained", "lighterglue-xfeat"),
                          ("dynamicglue_xfeat", "dynamicglue-xfeat")):
@@ -303,10 +303,10 @@ def results_xfeat(results: Results, page: Path) -> list[str]:
                                                  "dynamicglue_xfeat")}
     used = "; ".join(run_caption(xfeat, run) for run in xfeat["runs"] if run in runs)
     lines += ["", f"*XFeat keypoints, the same splits as above (512 keypoints; photographs also "
-              f"at 2048); VO: the mean over {xfeat['vo6']['scenes_per_grade']} scenes per grade "
+              f"at 2048); VO: the mean over {xfeat['vo']['scenes_per_grade']} scenes per grade "
               "with XFeat extracted in the loop; ms/pair: the matcher on the viewpoint pair "
               f"({link(page, 'end_to_end.json')}). Measured on a {xfeat['hardware']}: {used}; "
-              f"VO: {'; '.join(run_caption(xfeat, run) for run in sorted(set(xfeat['vo6']['runs'].values())))}. "
+              f"VO: {'; '.join(run_caption(xfeat, run) for run in sorted(set(xfeat['vo']['runs'].values())))}. "
               f"Source: {link(page, 'xfeat_gates.json')}.*"]
     return lines
 
@@ -720,10 +720,10 @@ TABLES: dict[str, Callable[[Results, Path], list[str]]] = {
     "lg-disk-early-exit": lg_disk_early_exit,
     "xfeat-thresholds": lambda r, p: thresholds(r, p, "dynamicglue_xfeat_thresholds.json"),
     "xfeat-evaluation": lambda r, p: evaluation(
-        r, p, "xfeat_gates.json", ["dynamicglue_lg@stage0", "dynamicglue_xfeat",
+        r, p, "xfeat_gates.json", ["dynamicglue_lg@start_v2", "dynamicglue_xfeat",
                                    "lighterglue_pretrained", "mnn"], "dynamicglue_xfeat"),
     "xfeat-gates": lambda r, p: gates(r, p, "xfeat_gates.json", "dynamicglue_xfeat", "v2 (0.3)"),
-    "xfeat-vo": lambda r, p: vo_ranks(r, p, "xfeat_gates.json", "vo6",
+    "xfeat-vo": lambda r, p: vo_ranks(r, p, "xfeat_gates.json", "vo",
                                       ["mnn", "lighterglue_pretrained", "dynamicglue_xfeat"]),
     "xfeat-speed": xfeat_speed,
     "bench-random-default": lambda r, p: bench_random(r, p, "inference", "default"),
