@@ -55,9 +55,9 @@ def test_kornia_lighterglue_gets_the_zoo_weights_and_matches():
 def test_a_pipeline_matcher_takes_inference_arguments():
     """``name@key=value+key=value`` builds the zoo model with those arguments; the plain name
     keeps the shipped settings; the label is the spec as given."""
-    spec = "dynamicglue-xfeat@cross_graph=once+depth_confidence=0.95"
+    spec = "dynamicglue-xfeat@filter_threshold=0.5+depth_confidence=-1"
     matcher, label = end_to_end.build_matcher(spec, None)
     plain, _ = end_to_end.build_matcher("dynamicglue-xfeat", None)
     assert label == spec
-    assert (matcher.matcher.cross_graph, matcher.matcher.depth_confidence) == ("once", 0.95)
-    assert (plain.matcher.cross_graph, plain.matcher.depth_confidence) == ("per_layer", -1.0)
+    assert (matcher.matcher.filter_threshold, matcher.matcher.depth_confidence) == (0.5, -1.0)
+    assert (plain.matcher.filter_threshold, plain.matcher.depth_confidence) == (0.3, 0.95)
