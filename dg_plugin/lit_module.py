@@ -134,15 +134,17 @@ class MatcherModule(LightningModule):
         if teacher is None and (teacher_refuses_moving or not distill_moving_batches):
             raise ValueError("teacher_refuses_moving and distill_moving_batches=False need a "
                              "teacher: set teacher")
+        frozen = _freeze_patterns(freeze)
+        # recorded only when used, so that checkpoints without it load in earlier versions
         self.save_hyperparameters({"matcher": matcher, "matcher_conf": matcher_conf,
                                    "scheduler_interval": scheduler_interval,
                                    "teacher": teacher, "distill_weight": distill_weight,
                                    "label_weight": label_weight,
                                    "teacher_refuses_moving": teacher_refuses_moving,
                                    "distill_moving_batches": distill_moving_batches,
-                                   "freeze": _freeze_patterns(freeze)})
+                                   **({"freeze": frozen} if frozen else {})})
         self.matcher = get_matcher(matcher, **matcher_conf)
-        freeze_parameters(self.matcher, self.hparams.freeze)
+        freeze_parameters(self.matcher, frozen)
         # a plain attribute, not a submodule: not trained, not in the checkpoint's state_dict
         teacher_module = None
         if teacher is not None:

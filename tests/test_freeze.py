@@ -60,3 +60,7 @@ def test_patterns_that_name_nothing_are_refused():
         MatcherModule("dynamicglue", CONF, freeze="self_layers.*")
     everything = MatcherModule("dynamicglue", CONF, freeze=["*"])
     assert not everything.trainable  # nothing left to learn: train.py only tests
+    # without patterns nothing is frozen and nothing new is recorded in the checkpoint
+    plain = MatcherModule("dynamicglue", CONF, freeze=[])
+    assert "freeze" not in plain.hparams
+    assert all(p.requires_grad for p in plain.matcher.parameters())
