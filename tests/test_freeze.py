@@ -36,9 +36,10 @@ def test_frozen_parameters_stay_and_the_others_learn():
     given = {id(p) for group in optimizer.param_groups for p in group["params"]}
     assert given == {id(p) for name, p in module.matcher.named_parameters()
                      if name not in expected}
+    pairs = batch()
     for _ in range(2):
         optimizer.zero_grad()
-        module.training_step(batch(), 0).backward()
+        module.training_step(pairs, 0).backward()
         optimizer.step()
     for name, p in module.matcher.named_parameters():
         if name in expected:

@@ -96,8 +96,9 @@ def reference_entry(table: dict[float, dict], threshold: float | None, name: str
 def score(candidate: Path, reference: Path, photo_keypoints: Sequence[int] = (512, 2048),
           reference_threshold: float | None = None, baseline: str = BASELINES["disk"]
           ) -> list[dict[str, Any]]:
-    """One row per threshold of all the candidate's sweeps: ``{"threshold", "passed", "failed", "auc20", "rows"}``
-    (``rows``: :func:`gate_rows` on validation), in threshold order."""
+    """One row per threshold that all the candidate's sweeps hold, in threshold order:
+    ``{"threshold", "passed", "failed", "auc20", "rows"}`` (``rows``: :func:`gate_rows` on
+    validation)."""
     street_c, photos_c = sweeps(candidate, photo_keypoints)
     street_r, photos_r = sweeps(reference, photo_keypoints)
     ref_street = street_row(reference_entry(street_r, reference_threshold, "street"))

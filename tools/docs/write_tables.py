@@ -458,9 +458,10 @@ def gate_thresholds(data: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     rows = []
     for row in data["rows"]:
         value = f"{row['threshold']:g}"
+        total = row["criteria"] + len(row["not_met"])
         rows.append([f"**{value}**" if row["threshold"] == data["shipped"] else value,
                      f2(row["AUC@5"]), f2(row["AUC@20"]), f2(row["P"]), f2(row["M_mov"]),
-                     f2(row["K_mov"]), *photos(row["photos"]), f"{row['criteria']} of 8",
+                     f2(row["K_mov"]), *photos(row["photos"]), f"{row['criteria']} of {total}",
                      ", ".join(row["not_met"]) or "-"])
     b = data["baseline"]
     rows.append([b["label"], f2(b["AUC@5"]), f2(b["AUC@20"]), f2(b["P"]), f2(b["M_mov"]),
