@@ -6,6 +6,7 @@
     python bench/profile_lg.py --sizes 512,2048 --pairs viewpoint
     python bench/profile_lg.py --matchers 'kornia-lightglue-disk,dynamicglue-lg-disk,dynamicglue-lg-disk@cross_graph=once'
     python bench/profile_lg.py --matchers 'kornia-lightglue-disk,logs/release/disk/<run>/checkpoints/<best>.ckpt'
+    python bench/profile_lg.py --features xfeat --sizes 1024,2048   # LighterGlue, dynamicglue-xfeat
 
 Stages, timed exclusively (a stage inside another counts for itself only):
 
@@ -25,11 +26,20 @@ Kornia's LightGlue (the authors' DISK weights, adaptive, the reference of ``make
 no graphs and no ``F``. A matcher is a zoo name with optional inference arguments
 (``name@key=value+key=value``, as ``bench/equal_time.py``), a checkpoint or an exported folder.
 Inputs: the real pairs of ``make bench`` (the static camera of ``vtest.avi`` and graf1 ->
-graf3, DISK at 1280 px, the N strongest keypoints; skimage's fallbacks without Debian's
-opencv-doc). Each matcher runs once for warm-up, then ``--repeats`` times interleaved with the
+graf3; skimage's fallbacks without Debian's opencv-doc). ``--features disk`` (default): DISK
+at 1280 px, the N strongest keypoints (``make bench``'s inputs); ``--features xfeat``: XFeat
+through ``dg_plugin.extract`` at 640 px, as ``bench/end_to_end.py`` extracts for its gates,
+with the authors' LighterGlue (``lighterglue-xfeat``) and ``dynamicglue-xfeat`` by default.
+Each matcher runs once for warm-up, then ``--repeats`` times interleaved with the
 others; the table holds the median per stage of the runs (the stage wrappers add a few
-per cent). The total column is the wall time of the wrapped forward. Prints markdown and
-writes it with the JSON to ``--out``.
+per cent). The total column is the wall time of the wrapped forward.
+
+Two columns compare every row with the first matcher's row of the same pair and N (the
+reference): ``x ref``, its total over the row's; and ``x ref, cross free``, its total over
+the row's total less the graphs, ``F`` and cross attention, the speed-up the row would have if
+its cross graph and cross attention cost nothing. Whatever the cross graph is made of, a model
+with the row's layers, exit and pruning is no faster than that. Prints markdown and writes it
+with the JSON to ``--out``.
 """
 
 from __future__ import annotations
@@ -53,7 +63,11 @@ from bench_inputs import add_real_pair_arguments, real_pair_arguments  # noqa: E
 
 ROOT = Path(__file__).resolve().parents[1]
 STAGES = ("graphs", "F", "self", "cross", "FFN", "head", "pruning", "exit", "other")
-DEFAULT_MATCHERS = ("kornia-lightglue-disk", "dynamicglue-lg-disk")
+# what a sparse cross graph can make cheaper: the graph, its epipolar features, the attention
+CROSS_STAGES = ("graphs", "F", "cross")
+DEFAULT_MATCHERS = {"disk": ("kornia-lightglue-disk", "dynamicglue-lg-disk"),
+                    "xfeat": ("lighterglue-xfeat", "dynamicglue-xfeat")}
+XFEAT_RESIZE = 640  # the longer side of bench/end_to_end.py's extraction
 
 
 class StageTimer:
@@ -178,12 +192,40 @@ def build(spec: str, timer: StageTimer) -> tuple[Callable[[dict], Any], list[Cal
     return run, undo
 
 
-def profile(specs: Sequence[str], sizes: Sequence[int], pairs: Sequence[str], repeats: int,
-            threads: int) -> list[dict[str, Any]]:
-    from bench_inputs import make_real_images, real_features, real_image_set
+def input_pairs(features: str) -> Callable[[str, int], dict[str, Any]]:
+    """``(pair, N) -> inputs`` in ``load_matcher``'s layout: the real pair's ``features``
+    (``disk``: ``make bench``'s cached DISK keypoints at 1280 px; ``xfeat``: extracted at
+    :data:`XFEAT_RESIZE` px as ``bench/end_to_end.py`` does)."""
+    from bench_inputs import make_real_images, real_features, real_image_set, real_photographs
 
+    if features == "disk":
+        disk = real_features(ROOT / ".cache" / "bench", real_image_set("auto"))
+        return lambda pair, n: make_real_images(n, pair, disk)
+    if features == "xfeat":
+        from end_to_end import extract_pair
+
+        photos = real_photographs(real_image_set("auto"))
+        return lambda pair, n: extract_pair(photos[pair]["images"], photos[pair]["timestamps"],
+                                            "xfeat", n, XFEAT_RESIZE)
+    raise ValueError(f"features must be one of {sorted(DEFAULT_MATCHERS)}, got {features!r}")
+
+
+def add_reference_ratios(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Set ``x_ref`` and ``x_ref_cross_free`` (module docstring) on every row, against the
+    first row of its ``(pair, size)``; returns ``rows``."""
+    references: dict[tuple[str, int], dict[str, Any]] = {}
+    for row in rows:
+        reference = references.setdefault((row["pair"], row["size"]), row)
+        dense = row["total"] - sum(row[stage] for stage in CROSS_STAGES)
+        row["x_ref"] = reference["total"] / row["total"]
+        row["x_ref_cross_free"] = reference["total"] / dense
+    return rows
+
+
+def profile(specs: Sequence[str], sizes: Sequence[int], pairs: Sequence[str], repeats: int,
+            threads: int, features: str = "disk") -> list[dict[str, Any]]:
     torch.set_num_threads(threads)
-    features = real_features(ROOT / ".cache" / "bench", real_image_set("auto"))
+    make_inputs = input_pairs(features)
     timer = StageTimer()
     matchers, undo = {}, []
     for spec in specs:
@@ -193,7 +235,7 @@ def profile(specs: Sequence[str], sizes: Sequence[int], pairs: Sequence[str], re
     try:
         for pair_name in pairs:
             for n in sizes:
-                inputs = make_real_images(n, pair_name, features)
+                inputs = make_inputs(pair_name, n)
                 runs: dict[str, list[dict[str, float]]] = {spec: [] for spec in matchers}
                 stops: dict[str, Any] = {}
                 with torch.inference_mode():
@@ -212,8 +254,9 @@ def profile(specs: Sequence[str], sizes: Sequence[int], pairs: Sequence[str], re
                             runs[spec].append(stages)
                             stops[spec] = int(torch.as_tensor(out["stop"]).reshape(-1)[0])
                 for spec, measured in runs.items():
-                    row = {"matcher": spec, "pair": pair_name,
-                           "keypoints": int(inputs["image0"]["keypoints"].shape[0]), "layers": stops[spec]}
+                    row = {"matcher": spec, "pair": pair_name, "size": n,
+                           "keypoints": int(inputs["image0"]["keypoints"].shape[0]),
+                           "layers": stops[spec]}
                     for stage in (*STAGES, "total"):
                         row[stage] = 1000 * statistics.median(run[stage] for run in measured)
                     rows.append(row)
@@ -221,30 +264,35 @@ def profile(specs: Sequence[str], sizes: Sequence[int], pairs: Sequence[str], re
     finally:
         for function in undo:
             function()
-    return rows
+    return add_reference_ratios(rows)
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
     lines = ["| matcher | pair | N | layers | total ms | "
-             + " | ".join(f"{stage} ms (%)" for stage in STAGES) + " |",
-             "|---|---|---:|---:|---:|" + "---:|" * len(STAGES)]
+             + " | ".join(f"{stage} ms (%)" for stage in STAGES) + " | x ref | x ref, cross free |",
+             "|---|---|---:|---:|---:|" + "---:|" * (len(STAGES) + 2)]
     for row in rows:
         cells = [f"{row[stage]:.0f} ({100 * row[stage] / row['total']:.0f})" for stage in STAGES]
         lines.append(f"| `{row['matcher']}` | {row['pair']} | {row['keypoints']} | "
-                     f"{row['layers']} | {row['total']:.0f} | " + " | ".join(cells) + " |")
+                     f"{row['layers']} | {row['total']:.0f} | " + " | ".join(cells)
+                     + f" | {row['x_ref']:.2f} | {row['x_ref_cross_free']:.2f} |")
     return "\n".join(lines) + "\n"
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--matchers", default=",".join(DEFAULT_MATCHERS),
-                        help="comma-separated matcher specs (module docstring)")
+    parser.add_argument("--features", default="disk", choices=sorted(DEFAULT_MATCHERS),
+                        help="the keypoints matched (module docstring)")
+    parser.add_argument("--matchers", default=None,
+                        help="comma-separated matcher specs (module docstring); default: the "
+                             "authors' matcher of --features and our shipped one")
     add_real_pair_arguments(parser, "512,2048,4096", 3)
     parser.add_argument("--out", type=Path, default=ROOT / "logs" / "profile_lg")
     args = parser.parse_args(argv)
     sizes, pairs = real_pair_arguments(parser, args)
-    rows = profile([spec for spec in args.matchers.split(",") if spec], sizes, pairs,
-                   args.repeats, args.threads)
+    specs = (DEFAULT_MATCHERS[args.features] if args.matchers is None
+             else [spec for spec in args.matchers.split(",") if spec])
+    rows = profile(specs, sizes, pairs, args.repeats, args.threads, args.features)
     text = markdown(rows)
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
