@@ -58,11 +58,12 @@ def test_instrumented_matchers_return_the_same_matches_and_time_every_stage():
             for side, picture in (("0", image), ("1", image[20:, 10:]))}
     timer = profile_lg.StageTimer()
     for spec in ("lighterglue-xfeat", "dynamicglue-xfeat"):
+        with torch.inference_mode():
+            plain = load_matcher(spec)(pair)  # before any wrapper exists: no time recorded
         run, undo = profile_lg.build(spec, timer)
         timer.reset()
         with torch.inference_mode():
             timed = run(pair)
-            plain = load_matcher(spec)(pair)
         for function in undo:
             function()
         assert torch.equal(timed["matches0"], plain["matches0"])
